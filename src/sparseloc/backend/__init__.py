@@ -1,0 +1,1 @@
+"""backend stage (arrives with its issue)."""

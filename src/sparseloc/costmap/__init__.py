@@ -1,0 +1,1 @@
+"""costmap stage (arrives with its issue)."""

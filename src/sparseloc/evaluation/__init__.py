@@ -1,0 +1,1 @@
+"""evaluation stage (arrives with its issue)."""

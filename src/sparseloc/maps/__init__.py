@@ -1,0 +1,22 @@
+"""Sparse HD maps: the model, Lanelet2 IO, and the spatial index used every frame."""
+
+from .index import MapIndex, VisibleMap, resample_polyline
+from .info import format_summary, map_summary
+from .lanelet2_io import read_lanelet2, write_lanelet2
+from .model import (
+    ROAD_SUBTYPES,
+    VISIBLE_BORDER_TYPES,
+    GeoOrigin,
+    HdMap,
+    Lanelet,
+    LineString,
+    TrafficLight,
+    TrafficLightRule,
+    border_kind,
+)
+
+__all__ = [
+    "MapIndex", "VisibleMap", "resample_polyline", "format_summary", "map_summary",
+    "read_lanelet2", "write_lanelet2", "ROAD_SUBTYPES", "VISIBLE_BORDER_TYPES", "GeoOrigin",
+    "HdMap", "Lanelet", "LineString", "TrafficLight", "TrafficLightRule", "border_kind",
+]

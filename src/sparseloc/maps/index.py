@@ -1,0 +1,127 @@
+"""Spatial index of a map: lane borders resampled to points in a KD-tree, visibility queries."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..geometry import PinholeCamera
+from ..geometry.se3 import as_matrix
+from .model import HdMap, TrafficLight
+
+
+def resample_polyline(points: np.ndarray, spacing: float) -> np.ndarray:
+    """Points every ``spacing`` metres along a polyline (M,3), both ends kept; returns (K,3).
+
+    The last interval is shorter than ``spacing`` when the length is not a multiple of it.
+    """
+    P = np.asarray(points, dtype=float)
+    if len(P) < 2:
+        return P.copy()
+    seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 0:
+        return P[:1].copy()
+    t = np.arange(0.0, s[-1], spacing)
+    if s[-1] - t[-1] > 1e-9:
+        t = np.append(t, s[-1])
+    return np.stack([np.interp(t, s, P[:, k]) for k in range(3)], axis=1)
+
+
+@dataclass(frozen=True)
+class VisibleMap:
+    """What the map shows a camera at one pose.
+
+    Attributes:
+        points: (N,3) lane-border points in the world frame.
+        border: (N,) index of each point's border in :attr:`MapIndex.borders`.
+        uv: (N,2) their pixel positions; depth (N,) metres.
+        lights: the visible traffic lights; light_uv (L,2) their projected centres.
+    """
+
+    points: np.ndarray
+    border: np.ndarray
+    uv: np.ndarray
+    depth: np.ndarray
+    lights: tuple[TrafficLight, ...]
+    light_uv: np.ndarray
+
+
+class MapIndex:
+    """Lane-border points (every ``spacing`` m) and traffic lights of a map, in KD-trees.
+
+    Args:
+        hd: the map.
+        spacing: distance between resampled border points (m).
+    """
+
+    def __init__(self, hd: HdMap, spacing: float = 0.5):
+        if not spacing > 0:
+            raise ValueError(f"spacing must be positive, got {spacing}")
+        self.map = hd
+        self.spacing = float(spacing)
+        self.borders = hd.lane_borders
+        pts, owner = [], []
+        for i, ls in enumerate(self.borders):
+            r = resample_polyline(ls.points, spacing)
+            pts.append(r)
+            owner.append(np.full(len(r), i, dtype=np.int32))
+        self.points = np.concatenate(pts) if pts else np.zeros((0, 3))
+        self.point_border = np.concatenate(owner) if owner else np.zeros(0, dtype=np.int32)
+        self._tree = cKDTree(self.points[:, :2]) if len(self.points) else None
+        self.lights = tuple(hd.traffic_lights.values())
+        self.light_centers = (np.stack([t.center for t in self.lights]) if self.lights
+                              else np.zeros((0, 3)))
+        self.light_facing = (np.stack([t.facing for t in self.lights]) if self.lights
+                             else np.zeros((0, 3)))
+        self._light_tree = cKDTree(self.light_centers[:, :2]) if self.lights else None
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def near(self, xy: np.ndarray, radius: float) -> np.ndarray:
+        """Indices (K,) of border points within ``radius`` (horizontal) of ``xy`` (2,)."""
+        if self._tree is None:
+            return np.zeros(0, dtype=np.int64)
+        return np.asarray(self._tree.query_ball_point(np.asarray(xy)[:2], radius,
+                                                      return_sorted=False), dtype=np.int64)
+
+    def visible(self, T_world_vehicle, camera: PinholeCamera, max_range: float = 50.0,
+                margin: float = 0.0) -> VisibleMap:
+        """Lane-border points and traffic lights inside the camera frustum within range.
+
+        A point is visible when it projects inside the image (shrunk by ``margin`` px) and lies
+        in front of the camera no farther than ``max_range`` (horizontal distance from the
+        camera). A light is visible when its centre is, and its lamps face the camera.
+        """
+        T_wc = camera.T_world_camera(as_matrix(T_world_vehicle))
+        c = T_wc[:3, 3]
+        # The frustum within range lies in a disc of radius max_range around the camera;
+        # a disc centred half-way along the optical axis is tighter but needs the FOV, so keep
+        # the simple and exact-enough query here.
+        idx = self.near(c[:2], max_range)
+        proj = camera.project(self.points[idx], T_world_vehicle, margin=margin)
+        keep = proj.valid
+        idx = idx[keep]
+        order = np.argsort(idx, kind="stable")
+        idx = idx[order]
+        uv = proj.uv[keep][order]
+        depth = proj.depth[keep][order]
+
+        lights: tuple[TrafficLight, ...] = ()
+        light_uv = np.zeros((0, 2))
+        if self._light_tree is not None:
+            li = np.asarray(self._light_tree.query_ball_point(c[:2], max_range), dtype=np.int64)
+            if len(li):
+                lp = camera.project(self.light_centers[li], T_world_vehicle, margin=margin)
+                to_cam = c[None, :2] - self.light_centers[li, :2]
+                facing_ok = np.einsum("ij,ij->i", to_cam, self.light_facing[li, :2]) > 0
+                ok = lp.valid & facing_ok
+                li = li[ok]
+                order = np.argsort(li)
+                lights = tuple(self.lights[i] for i in li[order])
+                light_uv = lp.uv[ok][order]
+        return VisibleMap(points=self.points[idx], border=self.point_border[idx], uv=uv,
+                          depth=depth, lights=lights, light_uv=light_uv)

@@ -1,0 +1,271 @@
+"""Read and write :class:`HdMap` as Lanelet2 OSM files through the ``lanelet2`` package.
+
+Lane borders are the physically visible bounds of road lanelets; traffic lights come from
+``traffic_light`` line strings (their ``height`` tag) and the ``traffic_light`` regulatory
+elements that refer to them. Coordinates are local ENU (``LocalCartesianProjector``) around the
+map origin, which comes from the caller or, when not given, from the centre of the map's own
+latitude/longitude extent.
+"""
+
+from __future__ import annotations
+
+import os
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import MapError
+from .model import (
+    DEFAULT_LIGHT_HEIGHT,
+    GeoOrigin,
+    HdMap,
+    Lanelet,
+    LineString,
+    TrafficLight,
+    TrafficLightRule,
+)
+
+_RESERVED_LINE_TAGS = ("type", "subtype")
+_RESERVED_LIGHT_TAGS = ("type", "subtype", "height")
+_RESERVED_LANELET_TAGS = ("type", "subtype")
+
+
+def _projector(origin: GeoOrigin):
+    from lanelet2.io import Origin
+    from lanelet2.projection import LocalCartesianProjector
+
+    return LocalCartesianProjector(Origin(origin.lat, origin.lon, origin.alt))
+
+
+def _scan_osm(path: Path) -> GeoOrigin:
+    """Check that ``path`` is well-formed OSM XML; return the centre of its node extent.
+
+    Raises:
+        MapError: missing, empty, not XML, not OSM, or no nodes with coordinates.
+    """
+    if not path.exists():
+        raise MapError(path, "file not found")
+    if path.is_dir():
+        raise MapError(path, "is a directory, not a Lanelet2 .osm file")
+    if path.stat().st_size == 0:
+        raise MapError(path, "file is empty")
+    lat_min = lon_min = np.inf
+    lat_max = lon_max = -np.inf
+    ele_min = np.inf
+    root_tag = None
+    try:
+        for event, elem in ET.iterparse(path, events=("start", "end")):
+            if event == "start":
+                if root_tag is None:
+                    root_tag = elem.tag
+                    if root_tag != "osm":
+                        raise MapError(path, f"not an OSM file (root element <{root_tag}>)")
+                continue
+            if elem.tag == "node":
+                try:
+                    lat, lon = float(elem.attrib["lat"]), float(elem.attrib["lon"])
+                except (KeyError, ValueError):
+                    raise MapError(path, f"node {elem.attrib.get('id', '?')} has no valid lat/lon")
+                lat_min, lat_max = min(lat_min, lat), max(lat_max, lat)
+                lon_min, lon_max = min(lon_min, lon), max(lon_max, lon)
+                for tag in elem.iter("tag"):
+                    if tag.attrib.get("k") == "ele":
+                        try:
+                            ele_min = min(ele_min, float(tag.attrib.get("v", "")))
+                        except ValueError:
+                            pass
+            if elem.tag in ("node", "way", "relation"):
+                elem.clear()
+    except ET.ParseError as e:
+        line = e.position[0] if hasattr(e, "position") else "?"
+        raise MapError(path, f"malformed or truncated XML at line {line} ({e.msg if hasattr(e, 'msg') else e})")
+    except OSError as e:
+        raise MapError(path, f"cannot read ({e.strerror or e})")
+    if not np.isfinite(lat_min):
+        raise MapError(path, "map has no nodes")
+    alt = 0.0 if not np.isfinite(ele_min) else float(ele_min)
+    return GeoOrigin(lat=0.5 * (lat_min + lat_max), lon=0.5 * (lon_min + lon_max), alt=alt)
+
+
+def _points(ls) -> np.ndarray:
+    return np.array([(p.x, p.y, p.z) for p in ls], dtype=float).reshape(-1, 3)
+
+
+def _attrs(attributes, reserved) -> dict[str, str]:
+    return {str(k): str(v) for k, v in attributes.items() if k not in reserved}
+
+
+def _tag(attributes, key: str, default: str = "") -> str:
+    return str(attributes[key]) if key in attributes else default
+
+
+def read_lanelet2(path: str | os.PathLike, origin: GeoOrigin | None = None, *,
+                  require_road: bool = True) -> HdMap:
+    """Load a Lanelet2 OSM map.
+
+    Args:
+        path: the ``.osm`` file.
+        origin: origin of the local frame; default: centre of the map's lat/lon extent, at the
+            lowest ``ele`` of its nodes.
+        require_road: raise when the map has no road lanelet (a localization map needs one).
+
+    Raises:
+        MapError: one line naming the file and what is wrong with it.
+    """
+    import lanelet2
+
+    path = Path(path)
+    found_origin = _scan_osm(path)
+    origin = origin or found_origin
+    try:
+        lmap, _errors = lanelet2.io.loadRobust(str(path), _projector(origin))
+    except RuntimeError as e:
+        raise MapError(path, f"lanelet2 cannot parse it ({str(e).strip().splitlines()[0]})")
+
+    lines: dict[int, LineString] = {}
+    lights: dict[int, TrafficLight] = {}
+    for ls in lmap.lineStringLayer:
+        a = ls.attributes
+        typ = _tag(a, "type")
+        if len(ls) == 0:
+            continue
+        if typ == "traffic_light":
+            if len(ls) < 2:
+                continue
+            try:
+                height = float(_tag(a, "height", str(DEFAULT_LIGHT_HEIGHT)))
+            except ValueError:
+                raise MapError(path, f"traffic light {ls.id} has a non-numeric height {a['height']!r}")
+            lights[ls.id] = TrafficLight(id=ls.id, points=_points(ls), height=height,
+                                         subtype=_tag(a, "subtype"),
+                                         attributes=_attrs(a, _RESERVED_LIGHT_TAGS))
+        else:
+            lines[ls.id] = LineString(id=ls.id, points=_points(ls), type=typ,
+                                      subtype=_tag(a, "subtype"),
+                                      attributes=_attrs(a, _RESERVED_LINE_TAGS))
+
+    rules: dict[int, TrafficLightRule] = {}
+    for re in lmap.regulatoryElementLayer:
+        if _tag(re.attributes, "subtype") != "traffic_light" or not hasattr(re, "trafficLights"):
+            continue
+        light_ids = tuple(t.id for t in re.trafficLights() if t.id in lights)
+        stop = re.stopLine()
+        stop_id = stop.id if stop is not None and stop.id in lines else None
+        rules[re.id] = TrafficLightRule(id=re.id, lights=light_ids, stop_line=stop_id)
+
+    lanelets: dict[int, Lanelet] = {}
+    facing_hint: dict[int, np.ndarray] = {}
+    for ll in lmap.laneletLayer:
+        a = ll.attributes
+        left, right = ll.leftBound, ll.rightBound
+        for b in (left, right):
+            if b.id not in lines:  # a bound with zero points or typed like a light: keep it
+                lines[b.id] = LineString(id=b.id, points=_points(b) if len(b) else np.zeros((1, 3)),
+                                         type=_tag(b.attributes, "type"),
+                                         subtype=_tag(b.attributes, "subtype"),
+                                         attributes=_attrs(b.attributes, _RESERVED_LINE_TAGS))
+        regs = tuple(r.id for r in ll.regulatoryElements if r.id in rules)
+        lanelets[ll.id] = Lanelet(
+            id=ll.id, left=left.id, right=right.id, subtype=_tag(a, "subtype", "road"),
+            left_inverted=bool(left.inverted()), right_inverted=bool(right.inverted()),
+            regulatory=regs, attributes=_attrs(a, _RESERVED_LANELET_TAGS))
+        if regs and len(ll.centerline) >= 2:
+            c = _points(ll.centerline)
+            d = c[-1] - c[-2]
+            for r in regs:
+                for t in rules[r].lights:
+                    facing_hint.setdefault(t, -d)
+
+    # A rule's lanelet fixes which side of its line string a light faces.
+    for tid, hint in facing_hint.items():
+        t = lights[tid]
+        if float(np.dot(t.facing[:2], hint[:2])) < 0:
+            lights[tid] = TrafficLight(id=t.id, points=t.points, height=t.height,
+                                       facing=-t.facing, subtype=t.subtype,
+                                       attributes=t.attributes)
+
+    hd = HdMap(origin=origin, lines=lines, lanelets=lanelets, traffic_lights=lights, rules=rules)
+    if require_road and not hd.road_lanelets:
+        n = len(lanelets)
+        raise MapError(path, "map has no road lanelets" + (f" (it has {n} lanelets of other subtypes)" if n else ""))
+    return hd
+
+
+def write_lanelet2(hd: HdMap, path: str | os.PathLike) -> Path:
+    """Write ``hd`` as a Lanelet2 OSM file (coordinates through the map's own origin).
+
+    Points at the same position (to 1 mm) are written once and shared, so that lanelets whose
+    bounds meet are connected for Lanelet2's routing. The file is written to a temporary name
+    and renamed, so an interrupted write never leaves a half map under ``path``.
+    """
+    import lanelet2
+    from lanelet2.core import (
+        AttributeMap,
+        LaneletMap,
+        LineString3d,
+        Point3d,
+        TrafficLight as LLTrafficLight,
+    )
+    from lanelet2.core import Lanelet as LLLanelet
+
+    path = Path(path)
+    ids = list(hd.lines) + list(hd.lanelets) + list(hd.traffic_lights) + list(hd.rules)
+    next_id = [max(ids, default=0) + 1]
+    shared: dict[tuple[int, int, int], Point3d] = {}
+
+    def point(xyz) -> Point3d:
+        key = tuple(int(round(v * 1000.0)) for v in xyz)
+        p = shared.get(key)
+        if p is None:
+            p = Point3d(next_id[0], float(xyz[0]), float(xyz[1]), float(xyz[2]))
+            next_id[0] += 1
+            shared[key] = p
+        return p
+
+    def linestring(id_, pts, tags) -> LineString3d:
+        return LineString3d(id_, [point(x) for x in pts], AttributeMap(tags))
+
+    ll_lines = {}
+    for ls in hd.lines.values():
+        tags = {"type": ls.type, **({"subtype": ls.subtype} if ls.subtype else {}), **ls.attributes}
+        ll_lines[ls.id] = linestring(ls.id, ls.points, tags)
+    ll_lights = {}
+    for t in hd.traffic_lights.values():
+        tags = {"type": "traffic_light", **({"subtype": t.subtype} if t.subtype else {}),
+                "height": repr(float(t.height)), **t.attributes}
+        ll_lights[t.id] = linestring(t.id, t.points, tags)
+    ll_rules = {}
+    for r in hd.rules.values():
+        stop = ll_lines[r.stop_line] if r.stop_line is not None else None
+        lights = [ll_lights[i] for i in r.lights]
+        ll_rules[r.id] = (LLTrafficLight(r.id, AttributeMap(), lights, stop) if stop is not None
+                          else LLTrafficLight(r.id, AttributeMap(), lights))
+
+    lmap = LaneletMap()
+    for ll in hd.lanelets.values():
+        left = ll_lines[ll.left].invert() if ll.left_inverted else ll_lines[ll.left]
+        right = ll_lines[ll.right].invert() if ll.right_inverted else ll_lines[ll.right]
+        tags = {"type": "lanelet", "subtype": ll.subtype, **ll.attributes}
+        lanelet = LLLanelet(ll.id, left, right, AttributeMap(tags))
+        for r in ll.regulatory:
+            lanelet.addRegulatoryElement(ll_rules[r])
+        lmap.add(lanelet)
+    used = {ll.left for ll in hd.lanelets.values()} | {ll.right for ll in hd.lanelets.values()}
+    for ls_id, ls in ll_lines.items():
+        if ls_id not in used:
+            lmap.add(ls)
+    for t in ll_lights.values():
+        lmap.add(t)
+    for r in ll_rules.values():
+        lmap.add(r)
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.partial.osm")
+    errors = lanelet2.io.writeRobust(str(tmp), lmap, _projector(hd.origin))
+    if errors:
+        tmp.unlink(missing_ok=True)
+        raise MapError(path, f"lanelet2 could not write the map: {errors[0]}")
+    os.replace(tmp, path)
+    return path
+

@@ -1,0 +1,1 @@
+"""matching stage (arrives with its issue)."""

@@ -1,0 +1,1 @@
+"""perception stage (arrives with its issue)."""

@@ -1,0 +1,1 @@
+"""sim stage (arrives with its issue)."""
