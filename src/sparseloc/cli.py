@@ -34,7 +34,7 @@ def main() -> None:
 
 
 @main.command("map-info")
-@click.argument("map_path", metavar="MAP.osm", type=click.Path(dir_okay=False, path_type=str))
+@click.argument("map_path", metavar="MAP.osm")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object.")
 @click.option("--origin", nargs=2, type=float, metavar="LAT LON", default=None,
               help="Origin of the local metric frame (degrees). Default: centre of the map's extent.")

@@ -149,8 +149,8 @@ def read_lanelet2(path: str | os.PathLike, origin: GeoOrigin | None = None, *,
     for re in lmap.regulatoryElementLayer:
         if _tag(re.attributes, "subtype") != "traffic_light" or not hasattr(re, "trafficLights"):
             continue
-        light_ids = tuple(t.id for t in re.trafficLights() if t.id in lights)
-        stop = re.stopLine()
+        light_ids = tuple(t.id for t in re.trafficLights if t.id in lights)
+        stop = re.stopLine
         stop_id = stop.id if stop is not None and stop.id in lines else None
         rules[re.id] = TrafficLightRule(id=re.id, lights=light_ids, stop_line=stop_id)
 

@@ -204,7 +204,7 @@ class TrafficLight:
                 and self.subtype == other.subtype and abs(self.height - other.height) < 1e-9
                 and self.points.shape == other.points.shape
                 and np.allclose(self.points, other.points, atol=1e-5)
-                and np.allclose(self.facing, other.facing, atol=1e-6)
+                and np.allclose(self.facing, other.facing, atol=1e-4)
                 and dict(self.attributes) == dict(other.attributes))
 
 

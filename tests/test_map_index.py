@@ -1,0 +1,65 @@
+import numpy as np
+import pytest
+
+from sparseloc.geometry import PinholeCamera, pose
+from sparseloc.maps import MapIndex, resample_polyline
+
+
+def test_resample_spacing_and_ends():
+    P = np.array([[0, 0, 0], [3.0, 0, 0], [3.0, 4.0, 0]])
+    r = resample_polyline(P, 0.5)
+    assert len(r) == 15
+    np.testing.assert_allclose(r[0], P[0])
+    np.testing.assert_allclose(r[-1], P[-1])
+    steps = np.linalg.norm(np.diff(r, axis=0), axis=1)
+    np.testing.assert_allclose(steps, 0.5, atol=1e-12)
+    r = resample_polyline(P, 0.4)  # 7 m / 0.4: last step shorter
+    assert np.all(np.linalg.norm(np.diff(r, axis=0), axis=1) <= 0.4 + 1e-12)
+    np.testing.assert_allclose(r[-1], P[-1])
+    with pytest.raises(ValueError):
+        MapIndex.__init__(object.__new__(MapIndex), None, spacing=0)
+
+
+def test_visible_agrees_with_brute_force(fixture_map):
+    index = MapIndex(fixture_map, spacing=0.5)
+    cam = PinholeCamera.from_fov(640, 360, 70.0)
+    rng = np.random.default_rng(5)
+    for _ in range(30):
+        T = pose(rng.uniform(-60, 20), rng.uniform(-4, 20), 0.0, yaw=rng.uniform(-np.pi, np.pi))
+        vis = index.visible(T, cam, max_range=40.0)
+        # independent: project every point, keep those inside the image, in front, within range
+        p = cam.project(index.points, T)
+        c = cam.T_world_camera(T)[:3, 3]
+        near = np.linalg.norm(index.points[:, :2] - c[:2], axis=1) <= 40.0
+        expected = np.flatnonzero(p.valid & near)
+        np.testing.assert_array_equal(vis.points, index.points[expected])
+        np.testing.assert_allclose(vis.uv, p.uv[expected])
+        assert np.all(vis.depth > 0)
+
+
+def test_visible_border_points_belong_to_visible_borders(fixture_map):
+    index = MapIndex(fixture_map)
+    assert {b.id for b in index.borders} == {10, 11, 12}  # virtual lines left out
+    vis = index.visible(pose(-40, -1.75, 0), PinholeCamera.from_fov(640, 360, 90.0), 50.0)
+    ids = {index.borders[i].id for i in vis.border}
+    assert ids == {10, 11, 12}
+
+
+def test_traffic_light_visible_only_when_facing_the_camera(fixture_map):
+    index = MapIndex(fixture_map)
+    cam = PinholeCamera.from_fov(640, 360, 70.0)
+    approaching = index.visible(pose(-30, -1.75, 0), cam, 50.0)
+    assert [t.id for t in approaching.lights] == [20]
+    assert approaching.light_uv.shape == (1, 2)
+    # from behind the light (driving west past it), the lamps face away
+    behind = index.visible(pose(30, -4.5, 0, yaw=np.pi), cam, 50.0)
+    assert behind.lights == ()
+    # out of range
+    assert index.visible(pose(-80, -1.75, 0), cam, 50.0).lights == ()
+
+
+def test_empty_query_is_well_formed(fixture_map):
+    index = MapIndex(fixture_map)
+    vis = index.visible(pose(5000, 5000, 0), PinholeCamera.from_fov(640, 360, 70.0), 50.0)
+    assert vis.points.shape == (0, 3) and vis.uv.shape == (0, 2) and vis.border.shape == (0,)
+    assert vis.lights == () and vis.light_uv.shape == (0, 2)
