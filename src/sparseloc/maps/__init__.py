@@ -2,7 +2,7 @@
 
 from .index import MapIndex, VisibleMap, resample_polyline
 from .info import format_summary, map_summary
-from .lanelet2_io import read_lanelet2, write_lanelet2
+from .lanelet2_io import read_lanelet2, to_lanelet2_map, write_lanelet2
 from .model import (
     ROAD_SUBTYPES,
     VISIBLE_BORDER_TYPES,
@@ -17,6 +17,6 @@ from .model import (
 
 __all__ = [
     "MapIndex", "VisibleMap", "resample_polyline", "format_summary", "map_summary",
-    "read_lanelet2", "write_lanelet2", "ROAD_SUBTYPES", "VISIBLE_BORDER_TYPES", "GeoOrigin",
+    "read_lanelet2", "to_lanelet2_map", "write_lanelet2", "ROAD_SUBTYPES", "VISIBLE_BORDER_TYPES", "GeoOrigin",
     "HdMap", "Lanelet", "LineString", "TrafficLight", "TrafficLightRule", "border_kind",
 ]

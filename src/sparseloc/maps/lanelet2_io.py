@@ -192,14 +192,12 @@ def read_lanelet2(path: str | os.PathLike, origin: GeoOrigin | None = None, *,
     return hd
 
 
-def write_lanelet2(hd: HdMap, path: str | os.PathLike) -> Path:
-    """Write ``hd`` as a Lanelet2 OSM file (coordinates through the map's own origin).
+def to_lanelet2_map(hd: HdMap):
+    """Build a ``lanelet2.core.LaneletMap`` of ``hd`` (for writing, or for Lanelet2's routing).
 
-    Points at the same position (to 1 mm) are written once and shared, so that lanelets whose
-    bounds meet are connected for Lanelet2's routing. The file is written to a temporary name
-    and renamed, so an interrupted write never leaves a half map under ``path``.
+    Points at the same position (to 1 mm) become one shared point, so that lanelets whose
+    bounds meet are connected for Lanelet2's routing graph.
     """
-    import lanelet2
     from lanelet2.core import (
         AttributeMap,
         LaneletMap,
@@ -209,7 +207,6 @@ def write_lanelet2(hd: HdMap, path: str | os.PathLike) -> Path:
     )
     from lanelet2.core import Lanelet as LLLanelet
 
-    path = Path(path)
     ids = list(hd.lines) + list(hd.lanelets) + list(hd.traffic_lights) + list(hd.rules)
     next_id = [max(ids, default=0) + 1]
     shared: dict[tuple[int, int, int], Point3d] = {}
@@ -259,7 +256,19 @@ def write_lanelet2(hd: HdMap, path: str | os.PathLike) -> Path:
         lmap.add(t)
     for r in ll_rules.values():
         lmap.add(r)
+    return lmap
 
+
+def write_lanelet2(hd: HdMap, path: str | os.PathLike) -> Path:
+    """Write ``hd`` as a Lanelet2 OSM file (coordinates through the map's own origin).
+
+    Bounds that meet share their points (see :func:`to_lanelet2_map`). The file is written to a
+    temporary name and renamed, so an interrupted write never leaves a half map under ``path``.
+    """
+    import lanelet2
+
+    path = Path(path)
+    lmap = to_lanelet2_map(hd)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.partial.osm")
     errors = lanelet2.io.writeRobust(str(tmp), lmap, _projector(hd.origin))
@@ -268,4 +277,3 @@ def write_lanelet2(hd: HdMap, path: str | os.PathLike) -> Path:
         raise MapError(path, f"lanelet2 could not write the map: {errors[0]}")
     os.replace(tmp, path)
     return path
-
