@@ -16,20 +16,44 @@ from ..maps import HdMap
 
 @dataclass(frozen=True)
 class Terrain:
-    """Ground height ``z(x, y) = base + Σ_i a_i · sin(k_i · (x, y) + φ_i)`` (gentle hills).
+    """Ground height ``z(x, y) = base + Σ_i a_i · sin(k_i · (x, y) + φ_i) + grid(x, y)``.
+
+    Generated cities use the waves (gentle hills); dressed real maps use the grid, a height
+    field fitted to the map's own points.
 
     Attributes:
         base: height offset (m).
         waves: (W,4) rows ``(a_i, kx_i, ky_i, φ_i)``: amplitude (m), wave vector (rad/m), phase.
+        grid: (H,W) heights (m) sampled every ``grid_step`` m from ``grid_origin`` (x, y), bilinear
+            in between and clamped outside; or None.
     """
 
     base: float = 0.0
     waves: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    grid: np.ndarray | None = None
+    grid_origin: tuple[float, float] = (0.0, 0.0)
+    grid_step: float = 5.0
 
     def __post_init__(self) -> None:
         w = np.asarray(self.waves, dtype=float).reshape(-1, 4)
         w.setflags(write=False)
         object.__setattr__(self, "waves", w)
+        if self.grid is not None:
+            g = np.asarray(self.grid, dtype=float)
+            if g.ndim != 2 or min(g.shape) < 2 or not np.all(np.isfinite(g)):
+                raise ValueError(f"terrain grid must be a finite (H,W) array with H, W >= 2, got {g.shape}")
+            g.setflags(write=False)
+            object.__setattr__(self, "grid", g)
+
+    def _grid_coords(self, x, y):
+        gx = (np.asarray(x, dtype=float) - self.grid_origin[0]) / self.grid_step
+        gy = (np.asarray(y, dtype=float) - self.grid_origin[1]) / self.grid_step
+        h, w = self.grid.shape
+        gx = np.clip(gx, 0, w - 1 - 1e-9)
+        gy = np.clip(gy, 0, h - 1 - 1e-9)
+        i0 = np.floor(gx).astype(int)
+        j0 = np.floor(gy).astype(int)
+        return gx - i0, gy - j0, i0, j0
 
     def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Ground height at (x, y), any broadcastable shapes."""
@@ -38,6 +62,11 @@ class Terrain:
         z = np.full(np.broadcast(x, y).shape, self.base)
         for a, kx, ky, ph in self.waves:
             z = z + a * np.sin(kx * x + ky * y + ph)
+        if self.grid is not None:
+            fx, fy, i, j = self._grid_coords(x, y)
+            g = self.grid
+            z = z + ((1 - fx) * (1 - fy) * g[j, i] + fx * (1 - fy) * g[j, i + 1]
+                     + (1 - fx) * fy * g[j + 1, i] + fx * fy * g[j + 1, i + 1])
         return z
 
     def gradient(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -50,6 +79,11 @@ class Terrain:
             c = a * np.cos(kx * x + ky * y + ph)
             gx = gx + c * kx
             gy = gy + c * ky
+        if self.grid is not None:
+            fx, fy, i, j = self._grid_coords(x, y)
+            g = self.grid
+            gx = gx + ((1 - fy) * (g[j, i + 1] - g[j, i]) + fy * (g[j + 1, i + 1] - g[j + 1, i])) / self.grid_step
+            gy = gy + ((1 - fx) * (g[j + 1, i] - g[j, i]) + fx * (g[j + 1, i + 1] - g[j, i + 1])) / self.grid_step
         return gx, gy
 
 
