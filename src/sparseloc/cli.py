@@ -56,5 +56,78 @@ def map_info(map_path: str, as_json: bool, origin) -> None:
         click.echo(format_summary(map_path, summary))
 
 
+@main.group()
+def simulate() -> None:
+    """The proving ground: simulated cities (or a real Lanelet2 map), drives, odometry and
+    camera frames, written in the real formats a user brings (Lanelet2, Lyft Level 5,
+    BDD100K)."""
+
+
+@simulate.command("drive")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder to write (new or empty).")
+@click.option("--seed", default=0, show_default=True, help="Seed of the city, route, odometry noise and rendering.")
+@click.option("--length-km", default=2.6, show_default=True, help="Length of the drive.")
+@click.option("--map", "map_path", default=None, metavar="MAP.osm",
+              help="Drive a real Lanelet2 map (dressed with buildings, trees, lights) instead of a generated city.")
+@click.option("--fps", default=5.0, show_default=True, help="Camera frames per second (at most 30).")
+@click.option("--overwrite", is_flag=True, help="Replace an earlier simulation in --out.")
+def simulate_drive_cmd(out, seed, length_km, map_path, fps, overwrite) -> None:
+    """Simulate a drive and write it as a Lyft Level 5 perception-format dataset.
+
+    \b
+    OUT/map.osm              the Lanelet2 map (what is painted is what is mapped)
+    OUT/data/*.json          Lyft tables: scenes of ~25 s, samples, CAM_FRONT, ego poses, calibration
+    OUT/images/*.jpeg        the camera frames
+    OUT/odometry.txt         wheel odometry (velocity motion model, 1.5 % scale drift by default)
+    OUT/groundtruth/         drivable-area labels and traffic-light boxes of every frame
+    OUT/sparseloc_sim.json   what was simulated (written last: its presence means complete)
+    """
+    from .sim.pipeline import simulate_drive_dataset
+
+    m = simulate_drive_dataset(out, seed=seed, length_km=length_km, map_path=map_path, fps=fps,
+                               overwrite=overwrite)
+    click.echo(f"wrote {m['frames']} frames, {m['length_km']:.2f} km, {m['duration_s']:.0f} s of "
+               f"driving in {m['world']} to {out}")
+
+
+@simulate.command("perception")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder to write (new or empty).")
+@click.option("--images", default=2000, show_default=True, help="Number of images (train + val).")
+@click.option("--seed", default=0, show_default=True, help="Seed of the cities and drives.")
+@click.option("--overwrite", is_flag=True, help="Replace an earlier simulation in --out.")
+def simulate_perception_cmd(out, images, seed, overwrite) -> None:
+    """Render a BDD100K-layout perception set from many cities and random drives.
+
+    \b
+    OUT/images/100k/{train,val}/*.jpg
+    OUT/labels/det_20/det_{train,val}.json      traffic-light boxes
+    OUT/labels/drivable/masks/{train,val}/*.png 0 direct, 1 alternative, 2 background
+    Train and val come from different cities (20 % of the images are val).
+    """
+    from .sim.pipeline import simulate_perception_dataset
+
+    m = simulate_perception_dataset(out, images=images, seed=seed, overwrite=overwrite)
+    click.echo(f"wrote {m['images']['train']} train and {m['images']['val']} val images from "
+               f"{m['cities']} cities to {out}")
+
+
+@simulate.command("preview")
+@click.argument("dataset", metavar="DIR")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="PNG file to write.")
+@click.option("--frames", default=9, show_default=True, help="How many frames to show.")
+def simulate_preview_cmd(dataset, out, frames) -> None:
+    """Contact sheet of a simulated (or real) dataset: frames with their labels (direct
+    drivable blue, alternative red, traffic-light boxes yellow) and, for a drive, a top-down map
+    with the route."""
+    from pathlib import Path
+
+    from .sim.preview import preview_dataset
+
+    if not Path(dataset).is_dir():
+        raise InputError(dataset, "folder not found")
+    what = preview_dataset(dataset, out, n=frames)
+    click.echo(f"{out}: {what}")
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

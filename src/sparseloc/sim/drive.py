@@ -53,7 +53,9 @@ class Drive:
         direct: per frame, the lanelets labelled "direct drivable" (ego lane and the route
             ahead within 60 m).
         route: lanelet ids in driving order.
-        path: (P,3) the driven path (0.25 m spacing), for plots.
+        path: (P,3) the driven path (0.25 m spacing).
+        path_lanelet: (P,) lanelet of each path point.
+        distance: (N,) distance along ``path`` of each frame (m).
     """
 
     timestamps: np.ndarray
@@ -65,6 +67,8 @@ class Drive:
     direct: tuple[tuple[int, ...], ...]
     route: tuple[int, ...]
     path: np.ndarray
+    path_lanelet: np.ndarray
+    distance: np.ndarray
 
     def __len__(self) -> int:
         return len(self.timestamps)
@@ -256,7 +260,8 @@ def simulate_drive(world: World, seed: int = 0, config: DriveConfig | None = Non
     zpath = world.terrain.height(xy[:, 0], xy[:, 1])
     return Drive(timestamps=cfg.start_time + tf, poses=poses, speed=vf, accel=af,
                  yaw_rate=vf * kf, lanelet=lan, direct=tuple(direct),
-                 route=tuple(route), path=np.column_stack([xy, zpath]))
+                 route=tuple(route), path=np.column_stack([xy, zpath]), path_lanelet=own,
+                 distance=sf)
 
 
 def _lowpass(x: np.ndarray, dt: float, tau: float) -> np.ndarray:

@@ -1,0 +1,244 @@
+"""End-to-end simulation jobs behind ``sparseloc simulate``: a drive written as a Lyft Level 5
+dataset (plus Lanelet2 map, odometry and the simulator's ground truth), and a BDD100K-layout
+perception set from many cities.
+
+Both write into a hidden staging folder beside the target and rename it when complete, so an
+interrupted run never leaves a half-written dataset under the target name.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from ..errors import InputError
+from ..geometry import PinholeCamera, forward_camera_extrinsic
+from ..maps import read_lanelet2, write_lanelet2
+from .city import CityConfig, generate_city
+from .dress import dress_map
+from .drive import DriveConfig, simulate_drive
+from .lanegraph import LaneGraph
+from .odometry import OdometryModel, emulate_odometry
+from .signals import SignalPlan
+from .traffic import Traffic
+from .world import World
+
+MANIFEST = "sparseloc_sim.json"
+GROUNDTRUTH = "groundtruth"
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The simulated CAM_FRONT: image size, horizontal field of view, mounting."""
+
+    width: int = 640
+    height: int = 360
+    hfov_deg: float = 70.0
+    x: float = 1.6          # m ahead of the rear axle
+    z: float = 1.5          # m above the ground
+    pitch_down_deg: float = 2.0
+    jpeg_quality: int = 90
+
+    def camera(self) -> PinholeCamera:
+        return PinholeCamera.from_fov(self.width, self.height, self.hfov_deg,
+                                      forward_camera_extrinsic(self.x, 0.0, self.z,
+                                                               np.radians(self.pitch_down_deg)))
+
+
+def prepare_output(out: Path, overwrite: bool) -> Path:
+    """Check the target folder; return the staging folder to write into.
+
+    Raises:
+        InputError: ``out`` is a file, or a non-empty folder that is not an earlier output of
+            this command (or is one and ``overwrite`` is not set).
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(out, "exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        ours = (out / MANIFEST).is_file()
+        if not ours:
+            raise InputError(out, "folder holds something else (not an earlier sparseloc simulation); "
+                                  "choose an empty or new folder")
+        if not overwrite:
+            raise InputError(out, "holds an earlier simulation; pass --overwrite to replace it")
+    stage = out.parent / f".{out.name}.partial"
+    if stage.exists():
+        shutil.rmtree(stage)
+    stage.mkdir(parents=True)
+    return stage
+
+
+def commit_output(stage: Path, out: Path, manifest: dict) -> None:
+    """Write the manifest last and move the staging folder onto ``out``."""
+    tmp = stage / (MANIFEST + ".tmp")
+    tmp.write_text(json.dumps(manifest, indent=2))
+    os.replace(tmp, stage / MANIFEST)
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(stage, out)
+
+
+def build_world(seed: int, map_path: str | Path | None = None, city: CityConfig | None = None) -> World:
+    """A generated city, or a dressed real Lanelet2 map."""
+    if map_path is None:
+        return generate_city(seed, city)
+    hd = read_lanelet2(map_path)
+    return dress_map(hd, seed=seed, name=Path(map_path).stem)
+
+
+def simulate_drive_dataset(out: str | Path, *, seed: int = 0, length_km: float = 2.6,
+                           map_path: str | Path | None = None, fps: float = 5.0,
+                           camera: CameraConfig = CameraConfig(),
+                           odometry: OdometryModel = OdometryModel(),
+                           city: CityConfig | None = None, overwrite: bool = False,
+                           progress: bool = True) -> dict:
+    """Simulate a drive and write it as a Lyft Level 5 dataset; returns the manifest."""
+    from .lyft_writer import LyftWriter
+    from .render import Appearance, Renderer, encode_jpeg
+
+    if not (np.isfinite(length_km) and length_km > 0):
+        raise InputError(None, f"--length-km must be positive, got {length_km}")
+    if not (0 < fps <= 30):
+        raise InputError(None, f"--fps must be in (0, 30], got {fps}")
+    if map_path is not None and not Path(map_path).exists():
+        raise InputError(map_path, "map file not found")
+    out = Path(out)
+    stage = prepare_output(out, overwrite)
+    try:
+        world = build_world(seed, map_path, city)
+        graph = LaneGraph(world.map)
+        signals = SignalPlan(world.map, seed=world.seed)
+        drive = simulate_drive(world, seed=seed + 1, config=DriveConfig(length_m=length_km * 1000.0, fps=fps),
+                               graph=graph, signals=signals)
+        odo = emulate_odometry(drive.poses, drive.timestamps, odometry, seed=seed + 2)
+        cam = camera.camera()
+        write_lanelet2(world.map, stage / "map.osm")
+        renderer = Renderer(world, cam, seed=seed)
+        traffic = Traffic(graph, drive, seed=seed + 3)
+        writer = LyftWriter(stage, cam, map_origin=world.map.origin, log_name=f"sim-{world.name}-{seed}",
+                            location=world.name)
+        gt_dir = stage / GROUNDTRUTH / "drivable"
+        gt_dir.mkdir(parents=True)
+        rng = np.random.default_rng(seed + 4)
+        look = Appearance.random(rng)
+        lights = []
+        for k in tqdm(range(len(drive)), desc="rendering drive", unit="frame", disable=not progress):
+            if k % int(max(1, round(30 * fps))) == 0:   # the light changes slowly (every ~30 s)
+                look = Appearance.random(rng)
+            frame = renderer.render(drive.poses[k], direct_lanelets=drive.direct[k],
+                                    movers=traffic.boxes(k), appearance=look,
+                                    light_states=signals.light_states(drive.timestamps[k]),
+                                    rng=np.random.default_rng([seed, k]))
+            writer.add_frame(float(drive.timestamps[k]), drive.poses[k],
+                             encode_jpeg(frame.image, camera.jpeg_quality))
+            cv2.imwrite(str(gt_dir / f"{k:06d}.png"), frame.drivable)
+            lights.append({"frame": k, "timestamp": float(drive.timestamps[k]),
+                           "lights": [{"id": int(lb.light_id), "box": [float(v) for v in lb.box],
+                                       "occluded": float(lb.occluded), "truncated": bool(lb.truncated),
+                                       "color": lb.color} for lb in frame.lights]})
+        (stage / GROUNDTRUTH / "lights.json").write_text(json.dumps(lights))
+        writer.close(odo, odometry_model=odometry.to_dict())
+        steps = np.linalg.norm(np.diff(drive.poses[:, :3, 3], axis=0), axis=1)
+        manifest = {
+            "kind": "drive", "seed": seed, "world": world.name, "map": "map.osm",
+            "length_km": float(steps.sum() / 1000.0), "frames": len(drive), "fps": fps,
+            "duration_s": float(drive.timestamps[-1] - drive.timestamps[0]),
+            "camera": asdict(camera), "odometry_model": odometry.to_dict(),
+            "source_map": str(map_path) if map_path else None,
+        }
+        commit_output(stage, out, manifest)
+        return manifest
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
+
+
+def simulate_perception_dataset(out: str | Path, *, images: int = 2000, seed: int = 0,
+                                val_fraction: float = 0.2, images_per_city: int = 200,
+                                camera: CameraConfig = CameraConfig(), overwrite: bool = False,
+                                progress: bool = True) -> dict:
+    """Render a BDD100K-layout perception set; train and val come from different cities."""
+    from .bdd_writer import Bdd100kWriter
+    from .render import Appearance, Renderer, encode_jpeg
+
+    if images < 2:
+        raise InputError(None, f"--images must be at least 2 (one train, one val), got {images}")
+    if not (0 < val_fraction < 1):
+        raise InputError(None, f"validation fraction must be in (0, 1), got {val_fraction}")
+    out = Path(out)
+    stage = prepare_output(out, overwrite)
+    try:
+        n_cities = max(2, int(np.ceil(images / images_per_city)))
+        n_val_cities = max(1, int(round(n_cities * val_fraction)))
+        n_val = max(1, int(round(images * val_fraction)))
+        plan = []   # (city index, split, count)
+        train_cities = n_cities - n_val_cities
+        for c in range(n_cities):
+            if c < train_cities:
+                cnt = (images - n_val) // train_cities + (1 if c < (images - n_val) % train_cities else 0)
+                plan.append((c, "train", cnt))
+            else:
+                v = c - train_cities
+                cnt = n_val // n_val_cities + (1 if v < n_val % n_val_cities else 0)
+                plan.append((c, "val", cnt))
+        writer = Bdd100kWriter(stage)
+        bar = tqdm(total=images, desc="rendering perception set", unit="img", disable=not progress)
+        counts = {"train": 0, "val": 0}
+        for c, split, cnt in plan:
+            if cnt == 0:
+                continue
+            city_seed = seed * 1000 + c
+            rng = np.random.default_rng(city_seed)
+            world = generate_city(city_seed, CityConfig(blocks_x=4, blocks_y=4))
+            graph = LaneGraph(world.map)
+            signals = SignalPlan(world.map, seed=city_seed)
+            jitter = CameraConfig(camera.width, camera.height, camera.hfov_deg + rng.uniform(-3, 3),
+                                  camera.x, camera.z + rng.uniform(-0.15, 0.15),
+                                  camera.pitch_down_deg + rng.uniform(-1.5, 1.5), camera.jpeg_quality)
+            renderer = Renderer(world, jitter.camera(), seed=city_seed)
+            drive = simulate_drive(world, seed=city_seed + 1,
+                                   config=DriveConfig(length_m=max(300.0, cnt * 9.0), fps=1.0),
+                                   graph=graph, signals=signals)
+            traffic = Traffic(graph, drive, seed=city_seed + 2)
+            frames = np.sort(rng.choice(len(drive), size=min(cnt, len(drive)), replace=False))
+            for k in frames:
+                look = Appearance.random(rng)
+                frame = renderer.render(drive.poses[k], direct_lanelets=drive.direct[k],
+                                        movers=traffic.boxes(int(k)), appearance=look,
+                                        light_states=signals.light_states(drive.timestamps[k]),
+                                        rng=np.random.default_rng([city_seed, int(k)]))
+                boxes = np.array([lb.box for lb in frame.lights], dtype=float).reshape(-1, 4)
+                writer.add(split, f"sim{seed:03d}-{c:03d}-{int(k):05d}",
+                           encode_jpeg(frame.image, camera.jpeg_quality), frame.drivable, boxes,
+                           occluded=np.array([lb.occluded > 0.3 for lb in frame.lights], dtype=bool),
+                           truncated=np.array([lb.truncated for lb in frame.lights], dtype=bool),
+                           colors=[lb.color for lb in frame.lights],
+                           attributes=_bdd_attributes(look))
+                counts[split] += 1
+                bar.update(1)
+        bar.close()
+        writer.close()
+        manifest = {"kind": "perception", "seed": seed, "images": counts, "cities": n_cities,
+                    "val_cities": [c for c, s, _ in plan if s == "val"], "camera": asdict(camera)}
+        commit_output(stage, out, manifest)
+        return manifest
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
+
+
+def _bdd_attributes(look) -> dict:
+    """BDD100K frame attributes for an appearance (time of day from the sun's elevation)."""
+    elev = float(getattr(look, "sun_elevation", 45.0))
+    elev = np.degrees(elev) if abs(elev) <= np.pi / 2 + 1e-9 and elev < 2 else elev
+    timeofday = "daytime" if elev > 12 else "dawn/dusk"
+    weather = "overcast" if getattr(look, "overcast", False) else "clear"
+    return {"weather": weather, "timeofday": timeofday, "scene": "city street"}
