@@ -1,0 +1,116 @@
+"""Factors of the pose graph (PAPER §5), each one small function filling its Jacobian.
+
+* Lane borders: one factor per frame, one residual per visible map border point: the cost map
+  at its projection, under a Cauchy kernel applied per point (a whitened residual
+  ``r̃ = k·sqrt(log(1 + (c/σ)²/k²))``, so that ``½ r̃² = ρ(c/σ)``); its Jacobian is the cost-map
+  gradient times the camera Jacobian, chained through the kernel. Points leaving the image cost
+  the cap with zero gradient, and the cost map ramps to the cap at its borders, so there is no
+  jump.
+* Traffic lights: pixel error between an associated detection centre and the reprojected map
+  light, whitened by the detection's predicted centre variance, under GTSAM's Cauchy kernel.
+* Odometry: GTSAM's ``BetweenFactorPose3``.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import gtsam
+import numpy as np
+
+from ..geometry import PinholeCamera
+
+
+def cauchy_whiten(r: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
+    """Robust residual ``r̃ = k·sqrt(log(1 + r²/k²))`` (r ≥ 0 or signed) and dr̃/dr.
+
+    ``½ r̃²`` is the Cauchy loss ``ρ(r) = (k²/2)·log(1 + r²/k²)``; dr̃/dr → 1 as r → 0.
+    """
+    r = np.asarray(r, dtype=float)
+    x = (r / k) ** 2
+    L = np.log1p(x)
+    rt = np.sign(r) * k * np.sqrt(L)
+    small = x < 1e-12
+    safe_L = np.where(small, 1.0, L)
+    d = np.where(small, 1.0, np.abs(r) / (k * np.sqrt(safe_L) * (1.0 + x)))
+    return rt, d
+
+
+def lane_border_error(T_world_vehicle: gtsam.Pose3, points: np.ndarray, camera: PinholeCamera,
+                      sample: Callable, cap: float, sigma: float, k: float,
+                      jacobian: bool = False, min_depth: float = 1.0):
+    """Whitened robust residuals (M,) of lane-border points and their Jacobian (M,6).
+
+    Args:
+        points: (M,3) map border points (world).
+        sample: ``uv (M,2) -> (cost (M,), grad (M,2))`` of a cost map.
+        cap: cost of a point that does not project into the image.
+        sigma: cost (px) that counts as one standard deviation.
+        k: Cauchy scale in units of sigma.
+    """
+    proj = camera.project(points, T_world_vehicle, jacobian=jacobian, min_depth=min_depth)
+    front = proj.depth > min_depth
+    uv = np.where(front[:, None], proj.uv, -1e6)
+    c, g = sample(uv)
+    c = np.where(front, c, cap)
+    rt, d = cauchy_whiten(c / sigma, k)
+    if not jacobian:
+        return rt, None
+    g = np.where(front[:, None], g, 0.0)
+    J = np.einsum("ni,nij->nj", g, proj.jacobian) * (d / sigma)[:, None]
+    return rt, J
+
+
+def lane_border_factor(key: int, points: np.ndarray, camera: PinholeCamera, sample: Callable,
+                       cap: float, sigma: float, k: float) -> gtsam.CustomFactor:
+    """A ``CustomFactor`` on pose ``key`` with one residual per border point."""
+    pts = np.ascontiguousarray(points, dtype=float)
+    model = gtsam.noiseModel.Unit.Create(len(pts))
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        T = values.atPose3(this.keys()[0])
+        r, J = lane_border_error(T, pts, camera, sample, cap, sigma, k, jacobian=jacobians is not None)
+        if jacobians is not None:
+            jacobians[0] = J
+        return r
+
+    return gtsam.CustomFactor(model, [key], error)
+
+
+def light_error(T_world_vehicle: gtsam.Pose3, center_world: np.ndarray, detection_uv: np.ndarray,
+                camera: PinholeCamera, jacobian: bool = False):
+    """Pixel error (2,) reprojection − detection of one light centre, and its Jacobian (2,6)."""
+    p = camera.project(np.asarray(center_world, dtype=float)[None], T_world_vehicle, jacobian=jacobian,
+                       min_depth=0.5)
+    e = p.uv[0] - detection_uv
+    if p.depth[0] <= 0.5:
+        e = np.zeros(2)   # behind the camera: no information (never happens for matched lights)
+        return e, (np.zeros((2, 6)) if jacobian else None)
+    return e, (p.jacobian[0] if jacobian else None)
+
+
+def light_factor(key: int, center_world: np.ndarray, detection_uv: np.ndarray, center_var: np.ndarray,
+                 camera: PinholeCamera, k: float) -> gtsam.CustomFactor:
+    """Traffic-light reprojection factor with information from the predicted centre variance."""
+    c = np.asarray(center_world, dtype=float).copy()
+    z = np.asarray(detection_uv, dtype=float).copy()
+    sig = np.sqrt(np.maximum(np.asarray(center_var, dtype=float), 1e-4))
+    model = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(k),
+                                           gtsam.noiseModel.Diagonal.Sigmas(sig))
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        T = values.atPose3(this.keys()[0])
+        e, J = light_error(T, c, z, camera, jacobian=jacobians is not None)
+        if jacobians is not None:
+            jacobians[0] = J
+        return e
+
+    return gtsam.CustomFactor(model, [key], error)
+
+
+def odometry_factor(key_from: int, key_to: int, delta: np.ndarray, sigma: np.ndarray) -> gtsam.BetweenFactorPose3:
+    """``BetweenFactorPose3`` for a measured ``T_from_to`` with per-axis sigmas [ω, v] (6,)."""
+    from ..geometry import as_pose3
+
+    return gtsam.BetweenFactorPose3(key_from, key_to, as_pose3(delta),
+                                    gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, dtype=float)))

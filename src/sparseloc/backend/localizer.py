@@ -1,0 +1,250 @@
+"""Streaming localizer: a sliding-window pose graph over the last N frames (PAPER §5).
+
+Each frame adds its pose, the odometry ``BetweenFactorPose3`` from the previous pose, one
+lane-border factor (cost map at the projections of the visible map border points) and one factor
+per associated traffic light; GTSAM's incremental fixed-lag smoother keeps the last N poses and
+marginalises older ones. The newest pose comes out with its 6×6 marginal covariance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from ..costmap import CostMapConfig, build_costmap
+from ..geometry import PinholeCamera, as_matrix, as_pose3
+from ..maps import HdMap, MapIndex
+from ..matching import LightMatcher, MatcherConfig
+from ..perception import PerceptionOutput
+from .factors import lane_border_error, lane_border_factor, light_error, light_factor, odometry_factor
+
+# Standard deviations of a prior pose as a GNSS receiver gives it: [roll, pitch, yaw] rad, [x, y, z] m.
+DEFAULT_PRIOR_SIGMA = np.array([np.radians(1.0), np.radians(1.0), np.radians(3.0), 1.0, 1.0, 0.3])
+
+
+def X(i: int) -> int:
+    return gtsam.symbol("x", i)
+
+
+@dataclass(frozen=True)
+class LocalizerConfig:
+    """Back-end knobs; defaults chosen by measurement on simulated drives (see the README)."""
+
+    window: int = 10
+    costmap: str = "d+"
+    costmap_config: CostMapConfig = field(default_factory=CostMapConfig)
+    lane_sigma_px: float = 2.0       # cost (px) of one standard deviation
+    lane_cauchy_k: float = 2.0       # Cauchy scale, in standard deviations
+    max_points: int = 300            # border points per frame (evenly subsampled)
+    border_range: float = 45.0       # m
+    light_range: float = 80.0        # m
+    light_cauchy_k: float = 3.0
+    matcher: MatcherConfig = field(default_factory=MatcherConfig)
+    use_lights: bool = True
+    iterations: int = 2              # smoother updates per frame
+    relinearize_threshold: float = 0.005
+    odometry_sigma: tuple[float, ...] | None = None   # per step [ω (3) rad, v (3) m]; None: from the data
+    missing_odometry_sigma: tuple[float, ...] = (0.05, 0.05, 0.3, 5.0, 2.0, 0.5)
+
+    def __post_init__(self) -> None:
+        if self.window < 2:
+            raise ValueError(f"window must hold at least 2 poses, got {self.window}")
+        if self.costmap not in ("d", "d+"):
+            raise ValueError(f"unknown cost map {self.costmap!r}; choose 'd' or 'd+'")
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    """The newest pose of the window.
+
+    Attributes:
+        timestamp: s. pose: (4,4) ``T_world_vehicle``. covariance: (6,6) marginal covariance in
+        GTSAM's tangent order [ω, v] (rad, m), in the vehicle frame.
+        border_points: lane-border points used this frame. lights: traffic lights associated.
+        cost: final whitened squared error of this frame's perception factors.
+    """
+
+    timestamp: float
+    pose: np.ndarray
+    covariance: np.ndarray
+    border_points: int
+    lights: int
+    cost: float
+
+
+def subsample(n: int, k: int) -> np.ndarray:
+    """Indices of at most k of n items, evenly spread (deterministic)."""
+    if n <= k:
+        return np.arange(n)
+    return np.round(np.linspace(0, n - 1, k)).astype(int)
+
+
+class Localizer:
+    """Sliding-window localization in a sparse HD map.
+
+    Args:
+        hd: the map. camera: the camera the perception runs on (its image size must match the
+        perception outputs). config: back-end knobs. index: a prebuilt MapIndex (optional).
+    """
+
+    def __init__(self, hd: HdMap, camera: PinholeCamera, config: LocalizerConfig = LocalizerConfig(),
+                 index: MapIndex | None = None):
+        self.map = hd
+        self.camera = camera
+        self.config = config
+        self.index = index or MapIndex(hd)
+        self.matcher = LightMatcher(config.matcher)
+        self._k = -1
+        self._smoother = None
+        self._last_pose: gtsam.Pose3 | None = None
+        self._last_time: float | None = None
+
+    # -- set-up -------------------------------------------------------------------------------
+    def initialize(self, timestamp: float, T_world_vehicle, sigma: np.ndarray = DEFAULT_PRIOR_SIGMA) -> None:
+        """Start from a prior pose (e.g. from GNSS) with per-axis sigmas [ω (3) rad, v (3) m]."""
+        T = as_matrix(T_world_vehicle)
+        if not np.all(np.isfinite(T)):
+            raise ValueError("prior pose is not finite")
+        sigma = np.asarray(sigma, dtype=float)
+        if sigma.shape != (6,) or not np.all(sigma > 0):
+            raise ValueError(f"prior sigma must be 6 positive numbers, got {sigma}")
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self.config.relinearize_threshold)
+        params.relinearizeSkip = 1
+        self._smoother = gtsam.IncrementalFixedLagSmoother(float(self.config.window - 1) + 0.5, params)
+        self.matcher.reset()
+        self._k = -1
+        self._prior = (as_pose3(T), sigma)
+        self._last_pose = as_pose3(T)
+        self._last_time = float(timestamp)
+        self._pending_first = True
+
+    @property
+    def initialized(self) -> bool:
+        return self._smoother is not None
+
+    # -- one frame ----------------------------------------------------------------------------
+    def step(self, timestamp: float, perception: PerceptionOutput | None,
+             odometry: np.ndarray | None, odometry_sigma: np.ndarray | None = None) -> PoseEstimate:
+        """Add a frame and return the newest pose.
+
+        Args:
+            timestamp: frame time (s).
+            perception: the frame's perception (None: odometry only).
+            odometry: measured ``T_prev_this`` (4,4) since the previous step (ignored on the first
+                step after ``initialize``); None: no measurement (a loose motion prior is used).
+            odometry_sigma: (6,) sigmas of this step; default from the config.
+        """
+        if not self.initialized:
+            raise RuntimeError("call initialize() with a prior pose first")
+        cfg = self.config
+        self._k += 1
+        k = self._k
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        stamps = gtsam.FixedLagSmootherKeyTimestampMap()
+        if self._pending_first:
+            guess = self._prior[0]
+            graph.add(gtsam.PriorFactorPose3(X(k), guess, gtsam.noiseModel.Diagonal.Sigmas(self._prior[1])))
+            self._pending_first = False
+        else:
+            if odometry is not None:
+                delta = as_matrix(odometry)
+                if delta.shape != (4, 4) or not np.all(np.isfinite(delta)):
+                    raise ValueError(f"odometry at t={timestamp:.3f} is not a finite 4x4 pose")
+                sig = np.asarray(odometry_sigma if odometry_sigma is not None else
+                                 (cfg.odometry_sigma or cfg.missing_odometry_sigma), dtype=float)
+            else:
+                delta = np.eye(4)
+                sig = np.asarray(cfg.missing_odometry_sigma, dtype=float)
+            graph.add(odometry_factor(X(k - 1), X(k), delta, sig))
+            guess = self._last_pose.compose(as_pose3(delta))
+        values.insert(X(k), guess)
+        stamps.insert((X(k), float(k)))
+
+        n_pts, n_lights, lane_f, light_fs = 0, 0, None, []
+        if perception is not None:
+            lane_f, n_pts, light_fs = self._perception_factors(k, guess, perception)
+            if lane_f is not None:
+                graph.add(lane_f)
+            for f in light_fs:
+                graph.add(f)
+            n_lights = len(light_fs)
+        self._smoother.update(graph, values, stamps)
+        for _ in range(max(0, cfg.iterations - 1)):
+            self._smoother.update()
+        est = self._smoother.calculateEstimate()
+        T = est.atPose3(X(k))
+        try:
+            cov = self._smoother.marginalCovariance(X(k))
+        except RuntimeError:
+            cov = np.full((6, 6), np.nan)
+        cost = 0.0
+        for f in ([lane_f] if lane_f is not None else []) + light_fs:
+            cost += 2.0 * f.error(est)
+        self._last_pose = T
+        self._last_time = float(timestamp)
+        return PoseEstimate(float(timestamp), T.matrix(), np.asarray(cov), n_pts, n_lights, float(cost))
+
+    def _perception_factors(self, k: int, guess: gtsam.Pose3, perception: PerceptionOutput):
+        cfg = self.config
+        w, h = perception.size
+        if (w, h) != (self.camera.width, self.camera.height):
+            raise ValueError(f"perception is {w}x{h} but the camera is "
+                             f"{self.camera.width}x{self.camera.height}")
+        vis = self.index.visible(guess.matrix(), self.camera, max_range=max(cfg.border_range, cfg.light_range),
+                                 margin=-20.0)
+        lane_f, n_pts = None, 0
+        near = np.linalg.norm(vis.points[:, :2] - self.camera.T_world_camera(guess.matrix())[:2, 3], axis=1) \
+            <= cfg.border_range if len(vis.points) else np.zeros(0, bool)
+        pts = vis.points[near]
+        if len(pts):
+            cm = build_costmap(perception, cfg.costmap, cfg.costmap_config)
+            if cm.border.any():
+                pts = pts[subsample(len(pts), cfg.max_points)]
+                lane_f = lane_border_factor(X(k), pts, self.camera, cm.sample, cm.cap,
+                                            cfg.lane_sigma_px, cfg.lane_cauchy_k)
+                n_pts = len(pts)
+        light_fs = []
+        if cfg.use_lights and vis.lights and len(perception.detections):
+            assoc = self.matcher.associate(guess.matrix(), self.camera, vis.lights, perception.detections)
+            by_id = {t.id: t for t in vis.lights}
+            for a in assoc:
+                light_fs.append(light_factor(X(k), by_id[a.light_id].center, a.center, a.center_var,
+                                             self.camera, cfg.light_cauchy_k))
+        return lane_f, n_pts, light_fs
+
+
+def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception: PerceptionOutput,
+                          T_init, config: LocalizerConfig = LocalizerConfig(),
+                          max_iterations: int = 30) -> tuple[np.ndarray, float, int]:
+    """Relocalize one image with lane borders only (PAPER Table I): no odometry, no lights.
+
+    A very weak prior at the initial pose keeps the unobserved direction (longitudinal on a
+    straight road) from drifting. Returns (pose (4,4), final cost, number of border points).
+    """
+    cfg = config
+    T0 = as_pose3(T_init)
+    vis = hd_index.visible(T0.matrix(), camera, max_range=cfg.border_range, margin=-20.0)
+    if not len(vis.points):
+        return T0.matrix(), float("nan"), 0
+    cm = build_costmap(perception, cfg.costmap, cfg.costmap_config)
+    pts = vis.points[subsample(len(vis.points), cfg.max_points)]
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(lane_border_factor(X(0), pts, camera, cm.sample, cm.cap, cfg.lane_sigma_px, cfg.lane_cauchy_k))
+    graph.add(gtsam.PriorFactorPose3(X(0), T0, gtsam.noiseModel.Diagonal.Sigmas(
+        np.array([0.5, 0.5, 0.5, 5.0, 5.0, 5.0]))))
+    init = gtsam.Values()
+    init.insert(X(0), T0)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, init, params).optimize()
+    T = result.atPose3(X(0))
+    r, _ = lane_border_error(T, pts, camera, cm.sample, cm.cap, cfg.lane_sigma_px, cfg.lane_cauchy_k)
+    return T.matrix(), float(np.sum(r**2)), len(pts)
+
+
+__all__ = ["DEFAULT_PRIOR_SIGMA", "Localizer", "LocalizerConfig", "PoseEstimate", "localize_single_frame",
+           "light_error"]

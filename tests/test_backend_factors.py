@@ -1,0 +1,92 @@
+import gtsam
+import numpy as np
+import pytest
+
+from sparseloc.backend.factors import (
+    cauchy_whiten, lane_border_error, lane_border_factor, light_error, light_factor,
+)
+from sparseloc.geometry import PinholeCamera, pose, retract
+
+
+def smooth_cost(uv):
+    """An analytic stand-in for a cost map: value and exact gradient."""
+    u, v = uv[:, 0], uv[:, 1]
+    c = 5.0 + 3.0 * np.sin(u / 37.0) * np.cos(v / 23.0) + 0.001 * (u - 300) ** 2
+    gu = 3.0 / 37.0 * np.cos(u / 37.0) * np.cos(v / 23.0) + 0.002 * (u - 300)
+    gv = -3.0 / 23.0 * np.sin(u / 37.0) * np.sin(v / 23.0)
+    return c, np.stack([gu, gv], axis=1)
+
+
+@pytest.fixture
+def scene():
+    rng = np.random.default_rng(0)
+    cam = PinholeCamera.from_fov(640, 360, 70.0)
+    T = pose(3.0, -1.0, 0.2, yaw=0.3, pitch=0.01, roll=-0.02)
+    local = np.column_stack([rng.uniform(5, 40, 150), rng.uniform(-8, 8, 150), np.zeros(150)])
+    pts = np.stack([T.transformFrom(p) for p in local])
+    return cam, T, pts
+
+
+def fd_jacobian(f, T, h=1e-6):
+    cols = []
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = h
+        cols.append((f(retract(T, d)) - f(retract(T, -d))) / (2 * h))
+    return np.stack(cols, axis=-1)
+
+
+def test_cauchy_whitening_is_the_cauchy_loss():
+    r = np.linspace(-10, 10, 101)
+    for k in (0.5, 2.0):
+        rt, d = cauchy_whiten(r, k)
+        np.testing.assert_allclose(0.5 * rt**2, 0.5 * k**2 * np.log1p((r / k) ** 2), rtol=1e-12)
+        h = 1e-6
+        fd = (cauchy_whiten(r + h, k)[0] - cauchy_whiten(r - h, k)[0]) / (2 * h)
+        ok = np.abs(r) > 1e-3
+        np.testing.assert_allclose(d[ok], fd[ok], rtol=1e-6)
+        assert cauchy_whiten(np.array([0.0]), k)[1][0] == 1.0
+
+
+def test_lane_border_jacobian_matches_finite_differences(scene):
+    cam, T, pts = scene
+    r, J = lane_border_error(T, pts, cam, smooth_cost, 20.0, 2.0, 2.0, jacobian=True)
+    F = fd_jacobian(lambda X: lane_border_error(X, pts, cam, smooth_cost, 20.0, 2.0, 2.0)[0], T)
+    scale = np.abs(J).max(axis=1, keepdims=True) + 1e-9
+    assert np.all(np.abs(J - F) <= 1e-5 * scale + 1e-9)
+
+
+def test_points_behind_the_camera_cost_the_cap(scene):
+    cam, T, pts = scene
+    behind = np.stack([T.transformFrom(np.array([-5.0, 0.0, 0.0]))])
+    r, J = lane_border_error(T, behind, cam, smooth_cost, 20.0, 2.0, 2.0, jacobian=True)
+    assert r[0] == pytest.approx(cauchy_whiten(np.array([10.0]), 2.0)[0][0])
+    np.testing.assert_array_equal(J, 0.0)
+
+
+def test_custom_factor_matches_its_function(scene):
+    cam, T, pts = scene
+    f = lane_border_factor(1, pts, cam, smooth_cost, 20.0, 2.0, 2.0)
+    v = gtsam.Values()
+    v.insert(1, T)
+    r, J = lane_border_error(T, pts, cam, smooth_cost, 20.0, 2.0, 2.0, jacobian=True)
+    assert f.error(v) == pytest.approx(0.5 * np.sum(r**2))
+    lin = f.linearize(v)
+    A, b = lin.jacobian()
+    np.testing.assert_allclose(A, J, atol=1e-9)
+    np.testing.assert_allclose(b, -r, atol=1e-9)
+
+
+def test_light_jacobian_matches_finite_differences(scene):
+    cam, T, _ = scene
+    c = T.transformFrom(np.array([30.0, 2.0, 4.0]))
+    z = np.array([320.0, 100.0])
+    e, J = light_error(T, c, z, cam, jacobian=True)
+    F = fd_jacobian(lambda X: light_error(X, c, z, cam)[0], T)
+    np.testing.assert_allclose(J, F, rtol=1e-6, atol=1e-6 * np.abs(J).max())
+    f = light_factor(1, c, z, np.array([4.0, 9.0]), cam, k=3.0)
+    v = gtsam.Values()
+    v.insert(1, T)
+    w = e / np.sqrt([4.0, 9.0])
+    # GTSAM's robust error: the Cauchy loss of the whitened norm
+    assert f.error(v) == pytest.approx(0.5 * 9.0 * np.log1p(np.sum(w**2) / 9.0), rel=1e-9)
