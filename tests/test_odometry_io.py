@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sparseloc.datasets import Odometry, read_odometry, read_odometry_model, write_odometry
-from sparseloc.datasets.odometry import quaternion_from_rotation, rotation_from_quaternion
+from sparseloc.geometry import quaternion_from_rotation, rotation_from_quaternion
 from sparseloc.errors import InputError
 from sparseloc.geometry import matrices_from_xyz_ypr
 

@@ -24,7 +24,8 @@ import numpy as np
 from ..errors import InputError
 from ..geometry import PinholeCamera
 from ..maps import GeoOrigin
-from .odometry import ODOMETRY_FILENAME, pose_matrix, read_odometry
+from ..geometry import pose_matrix
+from .odometry import ODOMETRY_FILENAME, read_odometry
 from .sequence import Sequence
 
 #: Every table of the format, in the order the SDK loads them.

@@ -1,1 +1,6 @@
-"""evaluation stage (arrives with its issue)."""
+"""Evaluation: trajectories, error metrics, plots, the paper's experiments."""
+
+from .metrics import errors_along, trajectory_metrics
+from .trajectory import read_tum, write_kitti, write_tum
+
+__all__ = ["errors_along", "trajectory_metrics", "read_tum", "write_kitti", "write_tum"]

@@ -14,8 +14,11 @@ from .se3 import (
     orthonormalize,
     pose,
     pose_error,
+    pose_matrix,
+    quaternion_from_rotation,
     retract,
     rot_to_ypr,
+    rotation_from_quaternion,
     skew,
     transform_points,
     ypr_to_rot,
@@ -24,5 +27,6 @@ from .se3 import (
 __all__ = [
     "PinholeCamera", "Projection", "forward_camera_extrinsic", "PoseError", "as_matrix",
     "as_pose3", "error_statistics", "inverse", "matrices_from_xyz_ypr", "orthonormalize", "pose",
-    "pose_error", "retract", "rot_to_ypr", "skew", "transform_points", "ypr_to_rot",
+    "pose_error", "pose_matrix", "quaternion_from_rotation", "retract",
+    "rotation_from_quaternion", "rot_to_ypr", "skew", "transform_points", "ypr_to_rot",
 ]

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 PoseLike = "gtsam.Pose3 | np.ndarray"
 
@@ -130,6 +131,43 @@ def skew(w: np.ndarray) -> np.ndarray:
 def retract(T: gtsam.Pose3, xi: np.ndarray) -> gtsam.Pose3:
     """GTSAM's right perturbation ``T · Exp(ξ)`` with ξ = [ω (3), v (3)]."""
     return T.compose(gtsam.Pose3.Expmap(np.asarray(xi, dtype=float)))
+
+
+def quaternion_from_rotation(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions [w, x, y, z] with w ≥ 0 of rotation matrices (3,3) or (N,3,3).
+
+    Returns:
+        (4,) or (N,4) float64.
+    """
+    R = np.asarray(R, dtype=float)
+    q_xyzw = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat()
+    q = np.concatenate([q_xyzw[:, 3:], q_xyzw[:, :3]], axis=1)
+    q[q[:, 0] < 0] *= -1.0
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return q[0] if R.ndim == 2 else q
+
+
+def rotation_from_quaternion(q_wxyz: np.ndarray) -> np.ndarray:
+    """Rotation matrices (3,3) or (N,3,3) of quaternions [w, x, y, z] (4,) or (N,4).
+
+    The quaternions are normalised first; they must be finite and non-zero.
+    """
+    q = np.asarray(q_wxyz, dtype=float)
+    Q = q.reshape(-1, 4)
+    Q = Q / np.linalg.norm(Q, axis=1, keepdims=True)
+    R = Rotation.from_quat(np.concatenate([Q[:, 1:], Q[:, :1]], axis=1)).as_matrix()
+    return R[0] if q.ndim == 1 else R
+
+
+def pose_matrix(translation: np.ndarray, q_wxyz: np.ndarray) -> np.ndarray:
+    """4×4 (or (N,4,4)) rigid transforms from translations (…,3) and quaternions [w,x,y,z] (…,4)."""
+    t = np.asarray(translation, dtype=float)
+    R = rotation_from_quaternion(q_wxyz)
+    M = np.zeros(t.shape[:-1] + (4, 4))
+    M[..., :3, :3] = R
+    M[..., :3, 3] = t
+    M[..., 3, 3] = 1.0
+    return M
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,8 @@ import numpy as np
 
 from ..datasets.bdd100k import jpeg_size
 from ..datasets.lyft import DEFAULT_JSON_DIR, DEFAULT_MAP_FILE, REQUIRED_TABLES, TABLE_NAMES
-from ..datasets.odometry import ODOMETRY_FILENAME, quaternion_from_rotation, write_odometry
+from ..datasets.odometry import ODOMETRY_FILENAME, write_odometry
+from ..geometry import quaternion_from_rotation
 from ..datasets.sequence import Odometry
 from ..geometry import PinholeCamera
 from ..maps import GeoOrigin
