@@ -167,3 +167,28 @@ def test_bad_maps_give_one_line_and_status_2(tmp_path, fixture_osm, case, expect
     lines = r.output.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0]
     assert "Traceback" not in r.output
+
+
+def test_real_map_quirks_lanelet_with_one_bound_and_partial_ele(tmp_path, fixture_osm):
+    root = ET.parse(fixture_osm).getroot()
+    # drop the right bound of lanelet 101 (real maps have such lanelets)
+    for rel in root.iter("relation"):
+        if rel.get("id") == "101":
+            for m in list(rel.iter("member")):
+                if m.get("role") == "right":
+                    rel.remove(m)
+    # half of the nodes lose their elevation: Lanelet2 reads them at 0
+    for i, node in enumerate(root.iter("node")):
+        if i % 2:
+            for tag in list(node.iter("tag")):
+                if tag.get("k") == "ele":
+                    node.remove(tag)
+    path = tmp_path / "quirks.osm"
+    ET.ElementTree(root).write(path)
+    hd = read_lanelet2(path)
+    assert hd.lanelets_missing_bounds == [101]
+    assert hd.origin.alt == 0.0
+    s = map_summary(hd)
+    assert s["road_lanelets"] == 2 and s["lanelets_missing_bounds"] == 1
+    r = CliRunner().invoke(main, ["map-info", str(path)])
+    assert r.exit_code == 0 and "1 lanelets have a missing bound" in r.output

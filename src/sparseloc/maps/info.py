@@ -8,7 +8,7 @@ from .model import HdMap
 def map_summary(hd: HdMap) -> dict:
     """Counts and extent of a map.
 
-    Keys: ``lanelets``, ``road_lanelets``, ``lane_border_km`` (visible lane-border length in km
+    Keys: ``lanelets``, ``road_lanelets``, ``lanelets_missing_bounds``, ``lane_border_km`` (visible lane-border length in km
     by kind), ``lane_border_km_total``, ``traffic_lights``, ``extent_m`` (``min``, ``max`` and
     ``size`` as [x, y, z] in metres, local frame), ``origin`` (lat, lon, alt).
     """
@@ -20,6 +20,7 @@ def map_summary(hd: HdMap) -> dict:
         "lane_border_km": {k: round(v, 4) for k, v in by_kind.items()},
         "lane_border_km_total": round(sum(by_kind.values()), 4),
         "traffic_lights": len(hd.traffic_lights),
+        "lanelets_missing_bounds": len(hd.lanelets_missing_bounds),
         "extent_m": {"min": [round(float(v), 3) for v in lo],
                      "max": [round(float(v), 3) for v in hi],
                      "size": [round(float(v), 3) for v in hi - lo]},
@@ -40,4 +41,6 @@ def format_summary(name: str, s: dict) -> str:
     for kind, km in s["lane_border_km"].items():
         out.append(f"  {kind:<12} {km:8.3f} km")
     out.append(f"extent         {size[0]:.1f} m x {size[1]:.1f} m, height range {size[2]:.1f} m")
+    if s.get("lanelets_missing_bounds"):
+        out.append(f"warning        {s['lanelets_missing_bounds']} lanelets have a missing bound")
     return "\n".join(out)

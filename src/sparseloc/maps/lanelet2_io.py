@@ -53,6 +53,7 @@ def _scan_osm(path: Path) -> GeoOrigin:
     lat_min = lon_min = np.inf
     lat_max = lon_max = -np.inf
     ele_min = np.inf
+    without_ele = False
     root_tag = None
     try:
         for event, elem in ET.iterparse(path, events=("start", "end")):
@@ -69,12 +70,15 @@ def _scan_osm(path: Path) -> GeoOrigin:
                     raise MapError(path, f"node {elem.attrib.get('id', '?')} has no valid lat/lon")
                 lat_min, lat_max = min(lat_min, lat), max(lat_max, lat)
                 lon_min, lon_max = min(lon_min, lon), max(lon_max, lon)
+                has_ele = False
                 for tag in elem.iter("tag"):
                     if tag.attrib.get("k") == "ele":
                         try:
                             ele_min = min(ele_min, float(tag.attrib.get("v", "")))
+                            has_ele = True
                         except ValueError:
                             pass
+                without_ele |= not has_ele
             if elem.tag in ("node", "way", "relation"):
                 elem.clear()
     except ET.ParseError as e:
@@ -84,7 +88,8 @@ def _scan_osm(path: Path) -> GeoOrigin:
         raise MapError(path, f"cannot read ({e.strerror or e})")
     if not np.isfinite(lat_min):
         raise MapError(path, "map has no nodes")
-    alt = 0.0 if not np.isfinite(ele_min) else float(ele_min)
+    # Lanelet2 reads a node without ``ele`` at height 0: such nodes count as 0 here too
+    alt = 0.0 if not np.isfinite(ele_min) else float(min(ele_min, 0.0) if without_ele else ele_min)
     return GeoOrigin(lat=0.5 * (lat_min + lat_max), lon=0.5 * (lon_min + lon_max), alt=alt)
 
 
@@ -107,7 +112,7 @@ def read_lanelet2(path: str | os.PathLike, origin: GeoOrigin | None = None, *,
     Args:
         path: the ``.osm`` file.
         origin: origin of the local frame; default: centre of the map's lat/lon extent, at the
-            lowest ``ele`` of its nodes.
+            lowest ``ele`` of its nodes (a node without ``ele`` is at 0, as Lanelet2 reads it).
         require_road: raise when the map has no road lanelet (a localization map needs one).
 
     Raises:
@@ -161,7 +166,7 @@ def read_lanelet2(path: str | os.PathLike, origin: GeoOrigin | None = None, *,
         left, right = ll.leftBound, ll.rightBound
         for b in (left, right):
             if b.id not in lines:  # a bound with zero points or typed like a light: keep it
-                lines[b.id] = LineString(id=b.id, points=_points(b) if len(b) else np.zeros((1, 3)),
+                lines[b.id] = LineString(id=b.id, points=_points(b),
                                          type=_tag(b.attributes, "type"),
                                          subtype=_tag(b.attributes, "subtype"),
                                          attributes=_attrs(b.attributes, _RESERVED_LINE_TAGS))

@@ -63,7 +63,10 @@ class GeoOrigin:
 
 @dataclass(frozen=True, eq=False)
 class LineString:
-    """A Lanelet2 line string: (M,3) points with its ``type`` and ``subtype`` tags."""
+    """A Lanelet2 line string: (M,3) points with its ``type`` and ``subtype`` tags.
+
+    M may be 0: a lanelet whose bound is missing in the file keeps an empty bound.
+    """
 
     id: int
     points: np.ndarray
@@ -72,7 +75,7 @@ class LineString:
     attributes: MappingProxyType = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "points", _frozen_points(self.points, f"line {self.id}", 1))
+        object.__setattr__(self, "points", _frozen_points(self.points, f"line {self.id}", 0))
         object.__setattr__(self, "attributes", MappingProxyType(dict(self.attributes)))
 
     @property
@@ -86,6 +89,8 @@ class LineString:
 
     @property
     def length(self) -> float:
+        if len(self.points) < 2:
+            return 0.0
         return float(np.linalg.norm(np.diff(self.points, axis=0), axis=1).sum())
 
     def __eq__(self, other) -> bool:
@@ -270,6 +275,12 @@ class HdMap:
         ids = {b for ll in self.road_lanelets for b in (ll.left, ll.right)}
         return [self.lines[i] for i in sorted(ids) if self.lines[i].visible]
 
+    @property
+    def lanelets_missing_bounds(self) -> list[int]:
+        """Ids of lanelets whose left or right bound has no points."""
+        return [ll.id for ll in self.lanelets.values()
+                if not len(self.lines[ll.left].points) or not len(self.lines[ll.right].points)]
+
     def lane_border_length_by_kind(self) -> dict[str, float]:
         """Total visible lane-border length (m) per :func:`border_kind`, sorted by kind."""
         out: dict[str, float] = {}
@@ -279,7 +290,7 @@ class HdMap:
 
     def extent(self) -> tuple[np.ndarray, np.ndarray]:
         """(min (3,), max (3,)) of every line and light point."""
-        pts = [ls.points for ls in self.lines.values()] + [
+        pts = [ls.points for ls in self.lines.values() if len(ls.points)] + [
             t.points for t in self.traffic_lights.values()]
         if not pts:
             z = np.zeros(3)
