@@ -208,7 +208,7 @@ class Localizer:
                                             cfg.lane_sigma_px, cfg.lane_cauchy_k)
                 n_pts = len(pts)
         light_fs = []
-        if cfg.use_lights and vis.lights and len(perception.detections):
+        if cfg.use_lights:   # every frame, so that tracks age and end when lights are passed
             assoc = self.matcher.associate(guess.matrix(), self.camera, vis.lights, perception.detections)
             by_id = {t.id: t for t in vis.lights}
             for a in assoc:
