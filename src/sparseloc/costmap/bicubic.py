@@ -1,0 +1,130 @@
+"""Bicubic (Keys) sampling with analytic gradient, and the padding that makes it safe off-image.
+
+Keys cubic convolution with a = -0.5 (the Catmull-Rom spline): it interpolates (weights (0, 1, 0,
+0) at integer positions), reproduces quadratics and is C1, so the sampled cost has a continuous
+gradient. Grid coordinates: sample (x, y) of ``grid[y, x]`` at integer positions, x along columns.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+#: Keys (a = -0.5) weights as polynomials in the fraction f: w_tap = Σ_k f^k · _KEYS[k, tap] for
+#: the taps floor(x) + (-1, 0, 1, 2).
+_KEYS = 0.5 * np.array([[0.0, 2.0, 0.0, 0.0],
+                        [-1.0, 0.0, 1.0, 0.0],
+                        [2.0, -5.0, 4.0, -1.0],
+                        [-1.0, 3.0, -3.0, 1.0]])
+
+
+def keys_weights(f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Keys (a = -0.5) weights and their derivatives for the taps floor(x) + (-1, 0, 1, 2).
+
+    Args:
+        f: (...,) fractional part x - floor(x) in [0, 1).
+    Returns:
+        w: (...,4) weights (sum to 1), dw: (...,4) d w / d x (sum to 0).
+    """
+    f = np.asarray(f, dtype=float)
+    f2 = f * f
+    one = np.ones_like(f)
+    powers = np.stack([one, f, f2, f2 * f], axis=-1)
+    dpowers = np.stack([np.zeros_like(f), one, 2.0 * f, 3.0 * f2], axis=-1)
+    return powers @ _KEYS, dpowers @ _KEYS
+
+
+def sample_bicubic(grid: np.ndarray, x: np.ndarray, y: np.ndarray,
+                   fill: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bicubic value and gradient of ``grid`` at (x, y), vectorised.
+
+    Points whose 4×4 neighbourhood is not fully inside the grid (x outside ``[1, W-3]`` or y
+    outside ``[1, H-3]``), and non-finite points, get ``fill`` with zero gradient; pad the grid so
+    that its outer 4 pixels equal ``fill`` and this is continuous (:func:`pad_to_constant`).
+
+    Args:
+        grid: (H,W) float image, H, W >= 4.
+        x, y: (N,) grid coordinates (x along columns, y along rows).
+        fill: value outside.
+    Returns:
+        value (N,), d value / dx (N,), d value / dy (N,), float64.
+    """
+    x = np.asarray(x, dtype=float).reshape(-1)
+    y = np.asarray(y, dtype=float).reshape(-1)
+    h, w = grid.shape
+    fill = float(fill)
+    value = np.full(x.shape, fill)
+    gx = np.zeros(x.shape)
+    gy = np.zeros(x.shape)
+    with np.errstate(invalid="ignore"):
+        inside = (x >= 1.0) & (x <= w - 3.0) & (y >= 1.0) & (y <= h - 3.0)   # NaN -> False
+    if not inside.any():
+        return value, gx, gy
+    xy = np.stack([x[inside], y[inside]])                   # (2,n)
+    i = np.floor(xy)
+    wts, dwts = keys_weights(xy - i)                        # (2,n,4)
+    i = i.astype(np.intp)
+    taps = (np.arange(-1, 3)[:, None] * w + np.arange(-1, 3)[None, :]).ravel()   # (16,) row-major
+    flat = np.ascontiguousarray(grid).ravel()
+    # relative to fill: a neighbourhood that is all fill gives exactly fill and zero gradient
+    patch = flat.take((i[1] * w + i[0])[:, None] + taps).reshape(-1, 4, 4).astype(float) - fill
+    along_x = patch @ np.stack([wts[0], dwts[0]], axis=2)  # (n,4 rows,2): value, d/dx per row
+    value[inside] += np.einsum("ni,ni->n", wts[1], along_x[:, :, 0])
+    gx[inside] = np.einsum("ni,ni->n", wts[1], along_x[:, :, 1])
+    gy[inside] = np.einsum("ni,ni->n", dwts[1], along_x[:, :, 0])
+    return value, gx, gy
+
+
+def _smoothstep(t: np.ndarray) -> np.ndarray:
+    t = np.clip(t, 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def pad_width(ramp: float) -> int:
+    """Pixels of padding for a ramp of ``ramp`` grid pixels: the ramp plus 4 constant pixels."""
+    return int(math.ceil(max(ramp, 0.0))) + 4
+
+
+def pad_to_constant(img: np.ndarray, ramp: float, value: float) -> tuple[np.ndarray, int]:
+    """Pad ``img`` so that it rises continuously to ``value`` outside.
+
+    Each padded pixel blends the replicated edge pixel e with ``value``:
+    ``e·(1 − s) + value·s``, s = smoothstep(d / ramp), d = Chebyshev distance (pixels) outside the
+    image. s reaches 1 at d = ramp, and the outermost 4 (or more) pixels equal ``value`` exactly,
+    so :func:`sample_bicubic` with ``fill=value`` is continuous, with a continuous gradient,
+    across the image edge and across the end of the padding.
+
+    Args:
+        img: (H,W) float32.
+        ramp: length of the ramp in pixels (> 0; 0 jumps to ``value`` right outside the image).
+        value: the constant outside.
+    Returns:
+        padded (H+2P, W+2P) float32, P = :func:`pad_width` (ramp).
+    """
+    h, w = img.shape
+    p = pad_width(ramp)
+    out = cv2.copyMakeBorder(np.ascontiguousarray(img, dtype=np.float32), p, p, p, p,
+                             cv2.BORDER_REPLICATE)
+    ramp = max(float(ramp), 1e-9)
+    # smoothstep is monotone, so s(max(dx, dy)) = max(s(dx), s(dy)): two 1-D weight vectors
+    sx = _smoothstep(_outside(w, p) / ramp).astype(np.float32)      # (W+2P,)
+    sy = _smoothstep(_outside(h, p) / ramp).astype(np.float32)      # (H+2P,)
+    c = np.float32(value)
+
+    def blend(region: np.ndarray, s: np.ndarray) -> None:
+        region *= 1.0 - s
+        region += c * s
+
+    blend(out[:p], np.maximum(sy[:p, None], sx[None, :]))
+    blend(out[p + h:], np.maximum(sy[p + h:, None], sx[None, :]))
+    blend(out[p:p + h, :p], sx[None, :p])
+    blend(out[p:p + h, p + w:], sx[None, p + w:])
+    return out, p
+
+
+def _outside(n: int, p: int) -> np.ndarray:
+    """(n+2p,) distance of each padded index from the unpadded range [p, p+n-1]."""
+    idx = np.arange(n + 2 * p)
+    return np.maximum(np.maximum(p - idx, idx - (p + n - 1)), 0).astype(float)
