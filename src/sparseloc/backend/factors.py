@@ -38,7 +38,7 @@ def cauchy_whiten(r: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
 
 def lane_border_error(T_world_vehicle: gtsam.Pose3, points: np.ndarray, camera: PinholeCamera,
                       sample: Callable, cap: float, sigma: float, k: float,
-                      jacobian: bool = False, min_depth: float = 1.0):
+                      jacobian: bool = False, min_depth: float = 1.0, weight: float = 1.0):
     """Whitened robust residuals (M,) of lane-border points and their Jacobian (M,6).
 
     Args:
@@ -47,6 +47,8 @@ def lane_border_error(T_world_vehicle: gtsam.Pose3, points: np.ndarray, camera: 
         cap: cost of a point that does not project into the image.
         sigma: cost (px) that counts as one standard deviation.
         k: Cauchy scale in units of sigma.
+        weight: factor on every residual after the kernel (< 1 when the points are correlated
+            and should count as fewer independent measurements).
     """
     proj = camera.project(points, T_world_vehicle, jacobian=jacobian, min_depth=min_depth)
     front = proj.depth > min_depth
@@ -55,21 +57,22 @@ def lane_border_error(T_world_vehicle: gtsam.Pose3, points: np.ndarray, camera: 
     c = np.where(front, c, cap)
     rt, d = cauchy_whiten(c / sigma, k)
     if not jacobian:
-        return rt, None
+        return weight * rt, None
     g = np.where(front[:, None], g, 0.0)
-    J = np.einsum("ni,nij->nj", g, proj.jacobian) * (d / sigma)[:, None]
-    return rt, J
+    J = np.einsum("ni,nij->nj", g, proj.jacobian) * (weight * d / sigma)[:, None]
+    return weight * rt, J
 
 
 def lane_border_factor(key: int, points: np.ndarray, camera: PinholeCamera, sample: Callable,
-                       cap: float, sigma: float, k: float) -> gtsam.CustomFactor:
+                       cap: float, sigma: float, k: float, weight: float = 1.0) -> gtsam.CustomFactor:
     """A ``CustomFactor`` on pose ``key`` with one residual per border point."""
     pts = np.ascontiguousarray(points, dtype=float)
     model = gtsam.noiseModel.Unit.Create(len(pts))
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         T = values.atPose3(this.keys()[0])
-        r, J = lane_border_error(T, pts, camera, sample, cap, sigma, k, jacobian=jacobians is not None)
+        r, J = lane_border_error(T, pts, camera, sample, cap, sigma, k, jacobian=jacobians is not None,
+                                 weight=weight)
         if jacobians is not None:
             jacobians[0] = J
         return r

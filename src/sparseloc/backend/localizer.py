@@ -36,9 +36,14 @@ class LocalizerConfig:
     costmap: str = "d+"
     costmap_config: CostMapConfig = field(default_factory=CostMapConfig)
     lane_sigma_px: float = 2.0       # cost (px) of one standard deviation
-    lane_cauchy_k: float = 2.0       # Cauchy scale, in standard deviations
+    lane_cauchy_k: float = 1.5       # Cauchy scale, in standard deviations
     max_points: int = 300            # border points per frame (evenly subsampled)
     border_range: float = 45.0       # m
+    image_margin: float = 10.0       # px: border points must project this far inside the image
+                                     # (the cost map ramps to its cap outside: points near the edge
+                                     # would be pulled into the image)
+    effective_points: float = 30.0   # border points are correlated: the frame counts as this many
+                                     # independent ones (each residual weighs sqrt(this / M))
     light_range: float = 80.0        # m
     light_cauchy_k: float = 3.0
     matcher: MatcherConfig = field(default_factory=MatcherConfig)
@@ -72,6 +77,12 @@ class PoseEstimate:
     border_points: int
     lights: int
     cost: float
+
+
+def point_weight(cfg: LocalizerConfig, n_points: int) -> float:
+    """Weight on each point's robust residual so that M correlated points count as
+    ``effective_points`` independent ones (never more than 1)."""
+    return float(min(1.0, np.sqrt(cfg.effective_points / max(n_points, 1))))
 
 
 def subsample(n: int, k: int) -> np.ndarray:
@@ -195,7 +206,7 @@ class Localizer:
             raise ValueError(f"perception is {w}x{h} but the camera is "
                              f"{self.camera.width}x{self.camera.height}")
         vis = self.index.visible(guess.matrix(), self.camera, max_range=max(cfg.border_range, cfg.light_range),
-                                 margin=-20.0)
+                                 margin=cfg.image_margin)
         lane_f, n_pts = None, 0
         near = np.linalg.norm(vis.points[:, :2] - self.camera.T_world_camera(guess.matrix())[:2, 3], axis=1) \
             <= cfg.border_range if len(vis.points) else np.zeros(0, bool)
@@ -205,7 +216,7 @@ class Localizer:
             if cm.border.any():
                 pts = pts[subsample(len(pts), cfg.max_points)]
                 lane_f = lane_border_factor(X(k), pts, self.camera, cm.sample, cm.cap,
-                                            cfg.lane_sigma_px, cfg.lane_cauchy_k)
+                                            cfg.lane_sigma_px, cfg.lane_cauchy_k, point_weight(cfg, len(pts)))
                 n_pts = len(pts)
         light_fs = []
         if cfg.use_lights:   # every frame, so that tracks age and end when lights are passed
@@ -227,7 +238,7 @@ def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception:
     """
     cfg = config
     T0 = as_pose3(T_init)
-    vis = hd_index.visible(T0.matrix(), camera, max_range=cfg.border_range, margin=-20.0)
+    vis = hd_index.visible(T0.matrix(), camera, max_range=cfg.border_range, margin=cfg.image_margin)
     if not len(vis.points):
         return T0.matrix(), float("nan"), 0
     cm = build_costmap(perception, cfg.costmap, cfg.costmap_config)

@@ -56,8 +56,9 @@ class OdometryModel:
         sv = np.sqrt(a[0] * v**2 + a[1] * omega**2) * dt + abs(self.scale_bias * v * dt)
         sw = np.sqrt(a[2] * v**2 + a[3] * omega**2) * dt + abs(self.yaw_rate_bias * dt)
         sg = np.sqrt(a[4] * v**2 + a[5] * omega**2) * dt
-        return np.array([self.sigma_roll, self.sigma_pitch, np.hypot(sw, sg),
-                         max(sv, 1e-3), max(abs(v * dt) * sw / 2.0, 1e-3), self.sigma_z])
+        # floors keep the information finite when the car stands still
+        return np.array([max(self.sigma_roll, 5e-4), max(self.sigma_pitch, 5e-4), max(np.hypot(sw, sg), 5e-4),
+                         max(sv, 5e-3), max(abs(v * dt) * sw / 2.0, 5e-3), max(self.sigma_z, 5e-3)])
 
 
 def true_velocities(poses: np.ndarray, timestamps: np.ndarray):

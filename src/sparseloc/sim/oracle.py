@@ -5,7 +5,10 @@ the network exists (and stays as the "perfect perception" ablation).
 Semantics. Evidence for the true class is high far from class borders and falls to almost
 nothing on them, so the Dirichlet uncertainty u = K/S peaks on the borders as it does for the
 network; the label is first warped by a smooth random displacement (borders off by a pixel or
-two), blurred, and some blobs lose evidence (shadows, glare).
+two), blurred, and some blobs lose evidence (shadows, glare). Painted lines and kerbs inside
+the drivable area (between two lanes of the same class, where the label has no edge) also get
+little evidence: an evidential network trained on drivable-area labels is unsure there too, and
+that is what the D+ cost map finds and the arg-max baseline D cannot.
 
 Boxes. Visible lights are detected with a probability that falls with occlusion and size; box
 edges get Gaussian noise whose variance is what the detector reports (aleatoric), plus a smaller
@@ -46,9 +49,34 @@ def _smooth_field(shape, amp: float, scale: float, rng: np.random.Generator) -> 
     return cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC) * amp
 
 
+def marking_mask(index, camera, T_world_vehicle, drivable: np.ndarray, max_range: float = 60.0) -> np.ndarray:
+    """(H,W) bool: visible map lane borders drawn into the image (1 px lines), kept only where
+    the label shows drivable area next to them (objects hide the ground there otherwise)."""
+    h, w = drivable.shape
+    mask = np.zeros((h, w), np.uint8)
+    T_wc = camera.T_world_camera(T_world_vehicle)
+    idx = index.near(T_wc[:2, 3], max_range)
+    if len(idx):
+        idx = np.sort(idx)
+        p = camera.project(index.points[idx], T_world_vehicle, margin=-50.0, min_depth=1.0)
+        same = (np.diff(index.point_border[idx]) == 0) & (np.diff(idx) == 1)
+        ok = same & p.valid[:-1] & p.valid[1:]
+        a = np.round(p.uv[:-1][ok]).astype(np.int32)
+        b = np.round(p.uv[1:][ok]).astype(np.int32)
+        if len(a):
+            segs = [seg.reshape(-1, 1, 2) for seg in np.stack([a, b], axis=1)]
+            cv2.polylines(mask, segs, False, 1, 1)
+    road = cv2.dilate((drivable != 2).astype(np.uint8), np.ones((3, 3), np.uint8))
+    return (mask > 0) & (road > 0)
+
+
 def oracle_semantics(drivable: np.ndarray, rng: np.random.Generator,
-                     cfg: OracleConfig = OracleConfig()) -> tuple[np.ndarray, np.ndarray]:
-    """Evidential probabilities (K,H,W) and uncertainty (H,W) from a label image (H,W) in {0,1,2}."""
+                     cfg: OracleConfig = OracleConfig(), markings: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Evidential probabilities (K,H,W) and uncertainty (H,W) from a label image (H,W) in {0,1,2}.
+
+    ``markings`` (H,W) bool: painted lines inside the drivable area (see :func:`marking_mask`).
+    """
     lab = np.asarray(drivable, dtype=np.uint8)
     if lab.ndim != 2:
         raise ValueError(f"drivable label must be (H,W), got {lab.shape}")
@@ -61,6 +89,11 @@ def oracle_semantics(drivable: np.ndarray, rng: np.random.Generator,
     edge = np.zeros((h, w), dtype=bool)
     edge[:, 1:] |= lab[:, 1:] != lab[:, :-1]
     edge[1:, :] |= lab[1:, :] != lab[:-1, :]
+    if markings is not None:
+        m = np.asarray(markings, dtype=np.uint8)
+        if cfg.warp_px > 0:
+            m = cv2.remap(m, gx + dx, gy + dy, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+        edge |= m > 0
     dist = cv2.distanceTransform((~edge).astype(np.uint8), cv2.DIST_L2, 3)
     strength = cfg.min_evidence + cfg.max_evidence * (1.0 - np.exp(-(dist / cfg.border_sigma) ** 2))
     for _ in range(rng.poisson(cfg.dropout_blobs)):
@@ -111,9 +144,10 @@ def oracle_detections(boxes: np.ndarray, occluded: np.ndarray, image_size: tuple
 
 
 def oracle_perception(drivable: np.ndarray, boxes: np.ndarray, occluded: np.ndarray,
-                      seed: int, cfg: OracleConfig = OracleConfig()) -> PerceptionOutput:
+                      seed: int, cfg: OracleConfig = OracleConfig(),
+                      markings: np.ndarray | None = None) -> PerceptionOutput:
     """Perception of one frame from its ground truth; deterministic for ``seed``."""
     rng = np.random.default_rng(seed)
-    probs, u = oracle_semantics(drivable, rng, cfg)
+    probs, u = oracle_semantics(drivable, rng, cfg, markings)
     h, w = u.shape
     return PerceptionOutput(probs, u, oracle_detections(boxes, occluded, (w, h), rng, cfg))

@@ -1,0 +1,161 @@
+"""The main job: a drive sequence and a map in, poses with covariances out (``sparseloc localize``).
+
+Reads the sequence (Lyft Level 5 format, simulated or real), takes perception from the oracle
+(the simulator's ground truth, degraded) or from a network checkpoint, runs the streaming
+:class:`~sparseloc.backend.localizer.Localizer` and writes the trajectory, the ground truth,
+metrics and the error plot.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from .backend.localizer import DEFAULT_PRIOR_SIGMA, Localizer, LocalizerConfig
+from .datasets import read_lyft_sequence, read_odometry_model
+from .datasets.sequence import Odometry, Sequence
+from .errors import InputError
+from .evaluation import trajectory_metrics, write_tum
+from .evaluation.metrics import errors_along
+from .evaluation.plots import plot_errors_along
+from .geometry import rot_to_ypr
+from .maps import MapIndex
+from .perception import PerceptionOutput
+from .sim.odometry import OdometryModel, emulate_odometry
+from .sim.oracle import marking_mask, oracle_perception
+
+GROUNDTRUTH = "groundtruth"
+
+
+class OraclePerception:
+    """Perception from the simulator's ground truth of a sequence (``DIR/groundtruth``): the
+    drivable labels and light boxes, plus the map's lane borders drawn with the true pose."""
+
+    def __init__(self, seq: Sequence, index: MapIndex, seed: int = 0):
+        self.root = Path(seq.root)
+        self.seq = seq
+        self.index = index
+        gt = self.root / GROUNDTRUTH
+        if not (gt / "lights.json").is_file() or not (gt / "drivable").is_dir():
+            raise InputError(gt, "no simulator ground truth here: --oracle needs a simulated drive "
+                                 "(sparseloc simulate drive); use --checkpoint for real data")
+        self.lights = json.loads((gt / "lights.json").read_text())
+        self.seed = seed
+
+    def __call__(self, k: int, image_path: Path) -> PerceptionOutput:
+        lab_path = self.root / GROUNDTRUTH / "drivable" / f"{k:06d}.png"
+        lab = cv2.imread(str(lab_path), cv2.IMREAD_UNCHANGED)
+        if lab is None:
+            raise InputError(lab_path, "missing or unreadable ground-truth label")
+        ls = self.lights[k]["lights"] if k < len(self.lights) else []
+        boxes = np.array([x["box"] for x in ls], dtype=float).reshape(-1, 4)
+        occ = np.array([x["occluded"] for x in ls], dtype=float)
+        marks = marking_mask(self.index, self.seq.camera, self.seq.T_world_vehicle[k], lab)
+        return oracle_perception(lab, boxes, occ, seed=int(self.seed * 1_000_003 + k), markings=marks)
+
+
+@dataclass(frozen=True)
+class LocalizationResult:
+    timestamps: np.ndarray
+    poses: np.ndarray          # (N,4,4)
+    covariances: np.ndarray    # (N,6,6)
+    border_points: np.ndarray
+    lights: np.ndarray
+    metrics: dict | None
+    odometry_emulated: bool
+
+
+def odometry_for(seq: Sequence, seed: int = 0) -> tuple[Odometry, OdometryModel, bool]:
+    """The sequence's odometry and its noise model, or odometry emulated from the ground truth."""
+    model_dict = read_odometry_model(seq.root / "odometry.txt") if (seq.root / "odometry.txt").exists() else None
+    model = OdometryModel(**{**model_dict, "alpha": tuple(model_dict["alpha"])}) if model_dict else OdometryModel()
+    if seq.odometry is not None:
+        return seq.odometry, model, False
+    if seq.T_world_vehicle is None:
+        raise InputError(seq.root, "the sequence has neither odometry nor ground-truth poses to emulate it from")
+    return emulate_odometry(seq.T_world_vehicle, seq.timestamps, model, seed=seed), model, True
+
+
+def step_sigmas(odo: Odometry, model: OdometryModel) -> np.ndarray:
+    """(M,6) per-step sigmas of the odometry factor from the model at the measured motion."""
+    dt = odo.t_to - odo.t_from
+    v = np.linalg.norm(odo.deltas[:, :2, 3], axis=1) / dt
+    w = rot_to_ypr(odo.deltas[:, :3, :3])[:, 0] / dt
+    return np.stack([model.step_sigma(a, b, c) for a, b, c in zip(v, w, dt)])
+
+
+def localize_sequence(seq: Sequence, hd, perception: Callable[[int, Path], PerceptionOutput] | None,
+                      config: LocalizerConfig = LocalizerConfig(), *, seed: int = 0,
+                      init_noise: np.ndarray | None = None, progress: bool = True,
+                      blackout: tuple[float, float] | None = None) -> LocalizationResult:
+    """Localize every frame of ``seq`` in ``hd``.
+
+    Args:
+        perception: frame index, image path → PerceptionOutput; None runs odometry only.
+        init_noise: (6,) sigmas [ω, v] of the noise added to the first ground-truth pose to make
+            the prior (a GNSS fix); default DEFAULT_PRIOR_SIGMA / 2. Zero for an exact start.
+        blackout: (start, end) seconds from the first frame without perception (a test of
+            recovery).
+    """
+    if seq.T_world_vehicle is None:
+        raise InputError(seq.root, "no ground-truth poses: an initial pose is needed (not supported yet)")
+    odo, model, emulated = odometry_for(seq, seed)
+    sig = step_sigmas(odo, model)
+    rng = np.random.default_rng(seed)
+    noise_sigma = DEFAULT_PRIOR_SIGMA / 2 if init_noise is None else np.asarray(init_noise, dtype=float)
+    xi = rng.normal(size=6) * noise_sigma
+    import gtsam
+
+    T0 = seq.T_world_vehicle[0] @ gtsam.Pose3.Expmap(xi).matrix()
+    loc = Localizer(hd, seq.camera, config)
+    loc.initialize(seq.timestamps[0], T0, np.maximum(noise_sigma, 1e-3) * 2)
+    # odometry steps by the frame they end at
+    step_of = {round(float(t), 6): i for i, t in enumerate(odo.t_to)}
+    N = len(seq)
+    poses = np.zeros((N, 4, 4))
+    covs = np.zeros((N, 6, 6))
+    npts = np.zeros(N, int)
+    nl = np.zeros(N, int)
+    t0 = seq.timestamps[0]
+    for k in tqdm(range(N), desc="localizing", unit="frame", disable=not progress):
+        t = float(seq.timestamps[k])
+        dark = blackout is not None and blackout[0] <= t - t0 < blackout[1]
+        p = perception(k, seq.images[k]) if (perception is not None and not dark) else None
+        i = step_of.get(round(t, 6))
+        delta = odo.deltas[i] if (k > 0 and i is not None) else None
+        est = loc.step(t, p, delta, sig[i] if i is not None else None)
+        poses[k], covs[k], npts[k], nl[k] = est.pose, est.covariance, est.border_points, est.lights
+    metrics = trajectory_metrics(seq.T_world_vehicle, poses)
+    return LocalizationResult(seq.timestamps.copy(), poses, covs, npts, nl, metrics, emulated)
+
+
+def write_results(out: Path, seq: Sequence, res: LocalizationResult, extra: dict | None = None) -> dict:
+    """trajectory.tum, groundtruth.tum, estimates.csv, metrics.json, errors.png under ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_tum(out / "trajectory.tum", res.timestamps, res.poses)
+    sig = np.sqrt(np.clip(np.diagonal(res.covariances, axis1=1, axis2=2), 0, None))
+    rows = ["t,border_points,lights,sigma_roll,sigma_pitch,sigma_yaw,sigma_x,sigma_y,sigma_z"]
+    rows += [f"{t!r},{a},{b}," + ",".join(f"{v:.6g}" for v in s)
+             for t, a, b, s in zip(res.timestamps, res.border_points, res.lights, sig)]
+    (out / "estimates.csv").write_text("\n".join(rows) + "\n")
+    metrics = dict(res.metrics or {})
+    if seq.T_world_vehicle is not None:
+        write_tum(out / "groundtruth.tum", seq.timestamps, seq.T_world_vehicle)
+        steps = np.linalg.norm(np.diff(seq.T_world_vehicle[:, :3, 3], axis=0), axis=1)
+        dist = np.concatenate([[0], np.cumsum(steps)])
+        plot_errors_along(out / "errors.png", dist, {"estimate": errors_along(seq.T_world_vehicle, res.poses)},
+                          title=f"{seq.root.name}: error along the drive")
+    metrics["odometry_emulated"] = res.odometry_emulated
+    metrics.update(extra or {})
+    tmp = out / "metrics.json.tmp"
+    tmp.write_text(json.dumps(metrics, indent=2))
+    os.replace(tmp, out / "metrics.json")
+    return metrics
