@@ -56,6 +56,64 @@ def map_info(map_path: str, as_json: bool, origin) -> None:
         click.echo(format_summary(map_path, summary))
 
 
+@main.command("localize")
+@click.option("--sequence", "sequence", required=True, metavar="DIR",
+              help="A drive in the Lyft Level 5 format (simulated, or real with --map).")
+@click.option("--map", "map_path", default=None, metavar="MAP.osm",
+              help="Lanelet2 map (default: the sequence's own map.osm).")
+@click.option("--oracle", is_flag=True, help="Perception from the simulator's ground truth (degraded like a network).")
+@click.option("--checkpoint", default=None, metavar="CKPT", help="Perception from a trained network checkpoint.")
+@click.option("--costmap", type=click.Choice(["d", "d+"], case_sensitive=False), default="d+", show_default=True,
+              help="Lane-border cost map: d+ (from the uncertainty) or d (arg-max borders, Pauls et al.).")
+@click.option("--window", default=10, show_default=True, help="Poses in the sliding window.")
+@click.option("--no-lights", is_flag=True, help="Do not use traffic lights.")
+@click.option("--seed", default=0, show_default=True, help="Seed of the oracle's errors and of the prior's noise.")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder for the results.")
+def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lights, seed, out) -> None:
+    """Localize a drive in a sparse HD map: the main job.
+
+    \b
+    Writes OUT/trajectory.tum (poses), OUT/estimates.csv (per frame: border points, lights,
+    sigmas of the 6x6 covariance), and when the sequence has ground truth: OUT/groundtruth.tum,
+    OUT/metrics.json (RMSE and MAE of lon, lat, z [m] and yaw, pitch, roll [deg]; frames;
+    max_lat) and OUT/errors.png. A sequence without odometry gets it emulated from its
+    ground-truth poses with the simulator's motion model.
+    """
+    from pathlib import Path
+
+    from .backend.localizer import LocalizerConfig
+    from .costmap import CostMapConfig
+    from .datasets import read_lyft_sequence
+    from .maps import MapIndex, read_lanelet2
+    from .run import OraclePerception, localize_sequence, write_results
+
+    if oracle == (checkpoint is not None):
+        raise click.UsageError("choose exactly one perception: --oracle or --checkpoint CKPT")
+    if checkpoint is not None:
+        raise InputError(checkpoint, "network checkpoints arrive with the perception stage; use --oracle for now")
+    seq = read_lyft_sequence(sequence)
+    mp = map_path or seq.map_path
+    if mp is None:
+        raise InputError(sequence, "no map.osm in the sequence: pass --map MAP.osm")
+    hd = read_lanelet2(mp, seq.map_origin if map_path is None else None)
+    index = MapIndex(hd)
+    cfg = LocalizerConfig(window=window, costmap=costmap.lower(), use_lights=not no_lights,
+                          costmap_config=CostMapConfig(scale=0.5))
+    perception = OraclePerception(seq, index, seed=seed)
+    res = localize_sequence(seq, hd, perception, cfg, seed=seed)
+    if res.odometry_emulated:
+        click.echo("the sequence has no odometry: emulated it from the ground-truth poses "
+                   "(velocity motion model, default noise)", err=True)
+    m = write_results(Path(out), seq, res, {"costmap": costmap.lower(), "window": window,
+                                            "perception": "oracle"})
+    if "mae" in m:
+        mae = m["mae"]
+        click.echo(f"{m['frames']} frames  MAE lon {mae['lon']:.3f} m  lat {mae['lat']:.3f} m  "
+                   f"z {mae['z']:.3f} m  yaw {mae['yaw']:.3f} deg  pitch {mae['pitch']:.3f} deg  "
+                   f"roll {mae['roll']:.3f} deg  (max |lat| {m['max_lat']:.2f} m)")
+    click.echo(f"results in {out}")
+
+
 @main.group()
 def simulate() -> None:
     """The proving ground: simulated cities (or a real Lanelet2 map), drives, odometry and
