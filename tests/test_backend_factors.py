@@ -90,3 +90,25 @@ def test_light_jacobian_matches_finite_differences(scene):
     w = e / np.sqrt([4.0, 9.0])
     # GTSAM's robust error: the Cauchy loss of the whitened norm
     assert f.error(v) == pytest.approx(0.5 * 9.0 * np.log1p(np.sum(w**2) / 9.0), rel=1e-9)
+
+
+def test_scaled_odometry_jacobians_match_finite_differences():
+    from sparseloc.backend.factors import scaled_odometry_error
+
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        A = pose(*rng.normal(size=3) * 10, yaw=rng.uniform(-3, 3), pitch=0.02, roll=-0.01)
+        delta = pose(1.1, 0.05, 0.01, yaw=0.03, pitch=0.002).matrix()
+        B = retract(A.compose(gtsam.Pose3(delta)), rng.normal(size=6) * 0.01)
+        s = 1.02
+        e, (Hp, Hn, Hs) = scaled_odometry_error(A, B, s, delta, jacobian=True)
+        Fp = fd_jacobian(lambda X: scaled_odometry_error(X, B, s, delta)[0], A)
+        Fn = fd_jacobian(lambda X: scaled_odometry_error(A, X, s, delta)[0], B)
+        h = 1e-6
+        Fs = (scaled_odometry_error(A, B, s + h, delta)[0] - scaled_odometry_error(A, B, s - h, delta)[0]) / (2 * h)
+        np.testing.assert_allclose(Hp, Fp, atol=1e-6)
+        np.testing.assert_allclose(Hn, Fn, atol=1e-6)
+        np.testing.assert_allclose(Hs[:, 0], Fs, atol=1e-6)
+        # the exact measurement gives zero error at the true scale
+        B0 = A.compose(gtsam.Pose3(gtsam.Rot3(delta[:3, :3]), 1.02 * delta[:3, 3]))
+        np.testing.assert_allclose(scaled_odometry_error(A, B0, 1.02, delta)[0], 0, atol=1e-9)

@@ -117,3 +117,41 @@ def odometry_factor(key_from: int, key_to: int, delta: np.ndarray, sigma: np.nda
 
     return gtsam.BetweenFactorPose3(key_from, key_to, as_pose3(delta),
                                     gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, dtype=float)))
+
+
+def scaled_odometry_error(T_prev: gtsam.Pose3, T_next: gtsam.Pose3, scale: float, delta: np.ndarray,
+                          jacobian: bool = False):
+    """Error (6,) ``Log(M(s)⁻¹ · T_prev⁻¹ · T_next)`` of an odometry step whose translation is
+    scaled by the unknown wheel-odometry scale s, ``M(s) = (R_meas, s · t_meas)``, and its
+    Jacobians w.r.t. T_prev (6,6), T_next (6,6) and s (6,1) (right perturbations).
+    """
+    R = delta[:3, :3]
+    t = delta[:3, 3]
+    M = gtsam.Pose3(gtsam.Rot3(R), scale * t)
+    D = T_prev.between(T_next)
+    E = M.between(D)
+    e = gtsam.Pose3.Logmap(E)
+    if not jacobian:
+        return e, None
+    J = gtsam.Pose3.LogmapDerivative(E)          # d Log(E · Exp(δ)) / dδ at δ = 0
+    H_next = J
+    H_prev = -J @ D.inverse().AdjointMap()
+    H_s = -(J @ E.inverse().AdjointMap() @ np.concatenate([np.zeros(3), R.T @ t]))[:, None]
+    return e, (H_prev, H_next, H_s)
+
+
+def scaled_odometry_factor(key_prev: int, key_next: int, key_scale: int, delta: np.ndarray,
+                           sigma: np.ndarray) -> gtsam.CustomFactor:
+    """Odometry between two poses with the wheel-odometry scale as a third (scalar) variable."""
+    d = np.asarray(delta, dtype=float).copy()
+    model = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, dtype=float))
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        k0, k1, ks = this.keys()
+        e, H = scaled_odometry_error(values.atPose3(k0), values.atPose3(k1), values.atDouble(ks), d,
+                                     jacobian=jacobians is not None)
+        if jacobians is not None:
+            jacobians[0], jacobians[1], jacobians[2] = H
+        return e
+
+    return gtsam.CustomFactor(model, [key_prev, key_next, key_scale], error)

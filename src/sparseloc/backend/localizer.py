@@ -18,7 +18,14 @@ from ..geometry import PinholeCamera, as_matrix, as_pose3
 from ..maps import HdMap, MapIndex
 from ..matching import LightMatcher, MatcherConfig
 from ..perception import PerceptionOutput
-from .factors import lane_border_error, lane_border_factor, light_error, light_factor, odometry_factor
+from .factors import (
+    lane_border_error,
+    lane_border_factor,
+    light_error,
+    light_factor,
+    odometry_factor,
+    scaled_odometry_factor,
+)
 
 # Standard deviations of a prior pose as a GNSS receiver gives it: [roll, pitch, yaw] rad, [x, y, z] m.
 DEFAULT_PRIOR_SIGMA = np.array([np.radians(1.0), np.radians(1.0), np.radians(3.0), 1.0, 1.0, 0.3])
@@ -26,6 +33,9 @@ DEFAULT_PRIOR_SIGMA = np.array([np.radians(1.0), np.radians(1.0), np.radians(3.0
 
 def X(i: int) -> int:
     return gtsam.symbol("x", i)
+
+
+S = gtsam.symbol("s", 0)   # the wheel-odometry scale
 
 
 @dataclass(frozen=True)
@@ -51,6 +61,8 @@ class LocalizerConfig:
     iterations: int = 2              # smoother updates per frame
     relinearize_threshold: float = 0.005
     odometry_sigma: tuple[float, ...] | None = None   # per step [ω (3) rad, v (3) m]; None: from the data
+    estimate_scale: bool = False     # estimate the wheel-odometry scale (tyre radius) online
+    scale_prior_sigma: float = 0.03  # prior on that scale around 1
     missing_odometry_sigma: tuple[float, ...] = (0.05, 0.05, 0.3, 5.0, 2.0, 0.5)
 
     def __post_init__(self) -> None:
@@ -131,6 +143,7 @@ class Localizer:
         self._last_pose = as_pose3(T)
         self._last_time = float(timestamp)
         self._pending_first = True
+        self.scale = 1.0
 
     @property
     def initialized(self) -> bool:
@@ -159,6 +172,9 @@ class Localizer:
         if self._pending_first:
             guess = self._prior[0]
             graph.add(gtsam.PriorFactorPose3(X(k), guess, gtsam.noiseModel.Diagonal.Sigmas(self._prior[1])))
+            if cfg.estimate_scale:
+                values.insert(S, 1.0)
+                graph.add(gtsam.PriorFactorDouble(S, 1.0, gtsam.noiseModel.Isotropic.Sigma(1, cfg.scale_prior_sigma)))
             self._pending_first = False
         else:
             if odometry is not None:
@@ -170,10 +186,18 @@ class Localizer:
             else:
                 delta = np.eye(4)
                 sig = np.asarray(cfg.missing_odometry_sigma, dtype=float)
-            graph.add(odometry_factor(X(k - 1), X(k), delta, sig))
-            guess = self._last_pose.compose(as_pose3(delta))
+            if cfg.estimate_scale and odometry is not None:
+                graph.add(scaled_odometry_factor(X(k - 1), X(k), S, delta, sig))
+                scaled = delta.copy()
+                scaled[:3, 3] *= self.scale
+                guess = self._last_pose.compose(as_pose3(scaled))
+            else:
+                graph.add(odometry_factor(X(k - 1), X(k), delta, sig))
+                guess = self._last_pose.compose(as_pose3(delta))
         values.insert(X(k), guess)
         stamps.insert((X(k), float(k)))
+        if cfg.estimate_scale:
+            stamps.insert((S, float(k)))   # the scale stays in the window
 
         n_pts, n_lights, lane_f, light_fs = 0, 0, None, []
         if perception is not None:
@@ -197,6 +221,8 @@ class Localizer:
             cost += 2.0 * f.error(est)
         self._last_pose = T
         self._last_time = float(timestamp)
+        if cfg.estimate_scale:
+            self.scale = float(est.atDouble(S))
         return PoseEstimate(float(timestamp), T.matrix(), np.asarray(cov), n_pts, n_lights, float(cost))
 
     def _perception_factors(self, k: int, guess: gtsam.Pose3, perception: PerceptionOutput):
@@ -249,7 +275,9 @@ def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception:
         np.array([0.5, 0.5, 0.5, 5.0, 5.0, 5.0]))))
     init = gtsam.Values()
     init.insert(X(0), T0)
-    params = gtsam.LevenbergMarquardtParams()
+    # diagonal (Marquardt) damping: the pose directions differ in scale by orders of magnitude,
+    # and plain λ·I damping stalls on them
+    params = gtsam.LevenbergMarquardtParams.CeresDefaults()
     params.setMaxIterations(max_iterations)
     result = gtsam.LevenbergMarquardtOptimizer(graph, init, params).optimize()
     T = result.atPose3(X(0))

@@ -61,13 +61,13 @@ def marking_mask(index, camera, T_world_vehicle, drivable: np.ndarray, max_range
         p = camera.project(index.points[idx], T_world_vehicle, margin=-50.0, min_depth=1.0)
         same = (np.diff(index.point_border[idx]) == 0) & (np.diff(idx) == 1)
         ok = same & p.valid[:-1] & p.valid[1:]
-        a = np.round(p.uv[:-1][ok]).astype(np.int32)
-        b = np.round(p.uv[1:][ok]).astype(np.int32)
+        a = np.round(p.uv[:-1][ok] * 16).astype(np.int32)   # 4 bits of sub-pixel precision
+        b = np.round(p.uv[1:][ok] * 16).astype(np.int32)
         if len(a):
             segs = [seg.reshape(-1, 1, 2) for seg in np.stack([a, b], axis=1)]
-            cv2.polylines(mask, segs, False, 1, 1)
+            cv2.polylines(mask, segs, False, 255, 1, cv2.LINE_AA, 4)
     road = cv2.dilate((drivable != 2).astype(np.uint8), np.ones((3, 3), np.uint8))
-    return (mask > 0) & (road > 0)
+    return (mask > 96) & (road > 0)
 
 
 def oracle_semantics(drivable: np.ndarray, rng: np.random.Generator,
@@ -86,9 +86,16 @@ def oracle_semantics(drivable: np.ndarray, rng: np.random.Generator,
         dy = _smooth_field((h, w), cfg.warp_px, 60.0, rng)
         gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         lab = cv2.remap(lab, gx + dx, gy + dy, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+    # both pixels of every label change: the low-evidence band is centred on the true edge
+    # (marking one side only shifts every border by half a pixel, which is a longitudinal
+    # bias of decimetres at 30 m)
     edge = np.zeros((h, w), dtype=bool)
-    edge[:, 1:] |= lab[:, 1:] != lab[:, :-1]
-    edge[1:, :] |= lab[1:, :] != lab[:-1, :]
+    dh = lab[:, 1:] != lab[:, :-1]
+    dv = lab[1:, :] != lab[:-1, :]
+    edge[:, 1:] |= dh
+    edge[:, :-1] |= dh
+    edge[1:, :] |= dv
+    edge[:-1, :] |= dv
     if markings is not None:
         m = np.asarray(markings, dtype=np.uint8)
         if cfg.warp_px > 0:

@@ -1,0 +1,99 @@
+"""The streaming localizer on a short simulated drive with oracle perception."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from sparseloc.backend.localizer import Localizer, LocalizerConfig
+from sparseloc.costmap import CostMapConfig
+from sparseloc.datasets import read_lyft_sequence
+from sparseloc.maps import MapIndex, TrafficLight, read_lanelet2
+from sparseloc.run import OraclePerception, localize_sequence
+from sparseloc.sim.city import CityConfig
+from sparseloc.sim.pipeline import simulate_drive_dataset
+
+CFG = LocalizerConfig(costmap_config=CostMapConfig(scale=0.5))
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "drive"
+    simulate_drive_dataset(out, seed=4, length_km=0.3, city=CityConfig(blocks_x=3, blocks_y=3),
+                           progress=False)
+    seq = read_lyft_sequence(out)
+    hd = read_lanelet2(seq.map_path, seq.map_origin)
+    return seq, hd, MapIndex(hd)
+
+
+def test_oracle_localization_is_much_better_than_odometry(drive):
+    seq, hd, index = drive
+    loc = localize_sequence(seq, hd, OraclePerception(seq, index), CFG, progress=False)
+    odo = localize_sequence(seq, hd, None, CFG, progress=False)
+    assert loc.metrics["mae"]["lat"] < 0.3
+    assert loc.metrics["mae"]["yaw"] < 0.6
+    assert loc.metrics["mae"]["lat"] < 0.5 * odo.metrics["mae"]["lat"]
+    assert np.all(np.isfinite(loc.covariances))
+    assert loc.border_points.mean() > 50
+
+
+def test_recovers_after_a_perception_blackout(drive):
+    seq, hd, index = drive
+    res = localize_sequence(seq, hd, OraclePerception(seq, index), CFG, progress=False, blackout=(8.0, 11.0))
+    from sparseloc.geometry import pose_error
+
+    e = pose_error(seq.T_world_vehicle, res.poses)
+    t = seq.timestamps - seq.timestamps[0]
+    dark = (t >= 8.0) & (t < 11.0)
+    assert res.border_points[dark].sum() == 0          # nothing seen for 3 s
+    after = (t >= 14.0) & (t < 20.0)
+    assert np.abs(e.lat[after]).max() < 0.5            # back on track
+    # the covariance grows in the dark and shrinks again
+    sig_y = np.sqrt(res.covariances[:, 4, 4])
+    k_dark_end = np.flatnonzero(dark)[-1]
+    assert sig_y[k_dark_end] > sig_y[np.flatnonzero(dark)[0] - 1]
+    assert sig_y[np.flatnonzero(after)[-1]] < sig_y[k_dark_end]
+
+
+def test_a_wrong_light_in_the_map_is_ridden_out(drive):
+    seq, hd, index = drive
+    good = localize_sequence(seq, hd, OraclePerception(seq, index), CFG, progress=False)
+    # move one light that the drive sees 3 m sideways in the map (not in the images)
+    seen = {}
+    for k in range(len(seq)):
+        for t in index.visible(seq.T_world_vehicle[k], seq.camera, 60.0).lights:
+            seen[t.id] = seen.get(t.id, 0) + 1
+    if not seen:
+        pytest.skip("this short drive passes no traffic light")
+    lid = max(seen, key=seen.get)
+    t = hd.traffic_lights[lid]
+    moved = dataclasses.replace(hd)
+    moved.traffic_lights = dict(hd.traffic_lights)
+    shift = np.array([-t.facing[1], t.facing[0], 0.0]) * 3.0
+    moved.traffic_lights[lid] = TrafficLight(t.id, t.points + shift, t.height, t.facing, t.subtype)
+    bad = localize_sequence(seq, moved, OraclePerception(seq, MapIndex(moved)), CFG, progress=False)
+    assert bad.metrics["max_lat"] < 1.0
+    assert bad.metrics["mae"]["lat"] < good.metrics["mae"]["lat"] + 0.1
+
+
+def test_empty_frames_and_bad_inputs(drive):
+    seq, hd, index = drive
+    loc = Localizer(hd, seq.camera, CFG, index)
+    with pytest.raises(RuntimeError, match="initialize"):
+        loc.step(0.0, None, None)
+    loc.initialize(seq.timestamps[0], seq.T_world_vehicle[0])
+    est = loc.step(seq.timestamps[0], None, None)                 # no perception at all
+    assert np.all(np.isfinite(est.pose)) and est.border_points == 0
+    from sparseloc.perception import Detections, PerceptionOutput
+
+    empty = PerceptionOutput(np.stack([np.zeros((360, 640)), np.zeros((360, 640)), np.ones((360, 640))]),
+                             np.full((360, 640), 0.05), Detections())
+    est = loc.step(seq.timestamps[1], empty, np.eye(4))            # all background: no borders
+    assert est.border_points == 0 and est.lights == 0
+    bad = np.eye(4)
+    bad[0, 3] = np.nan
+    with pytest.raises(ValueError, match="odometry"):
+        loc.step(seq.timestamps[2], None, bad)
+    small = PerceptionOutput(np.ones((3, 180, 320)) / 3, np.ones((180, 320)))
+    with pytest.raises(ValueError, match="320x180"):
+        loc.step(seq.timestamps[3], small, np.eye(4))
