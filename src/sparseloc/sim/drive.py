@@ -176,7 +176,16 @@ def simulate_drive(world: World, seed: int = 0, config: DriveConfig | None = Non
     rng = np.random.default_rng(seed)
     graph = graph or LaneGraph(world.map)
     signals = signals or SignalPlan(world.map, seed=world.seed)
-    P, owner, route = plan_route(graph, cfg.length_m, rng, cfg)
+    longest = 0.0
+    for _ in range(25):   # dead ends (real maps have them) can cut a route short: try other starts
+        P, owner, route = plan_route(graph, cfg.length_m, rng, cfg)
+        length = float(np.linalg.norm(np.diff(P[:, :2], axis=0), axis=1).sum())
+        if length >= cfg.length_m + 60.0:
+            break
+        longest = max(longest, length)
+    else:
+        raise ValueError(f"the map's road network gives routes of at most {max(longest - 60.0, 0.0):.0f} m "
+                         f"without a dead end; ask for a shorter drive than {cfg.length_m:.0f} m")
 
     # resample at 0.25 m and smooth (centre lines are polylines with corners)
     seg = np.linalg.norm(np.diff(P[:, :2], axis=0), axis=1)

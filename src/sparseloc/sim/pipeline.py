@@ -116,8 +116,11 @@ def simulate_drive_dataset(out: str | Path, *, seed: int = 0, length_km: float =
         world = build_world(seed, map_path, city)
         graph = LaneGraph(world.map)
         signals = SignalPlan(world.map, seed=world.seed)
-        drive = simulate_drive(world, seed=seed + 1, config=DriveConfig(length_m=length_km * 1000.0, fps=fps),
-                               graph=graph, signals=signals)
+        try:
+            drive = simulate_drive(world, seed=seed + 1, config=DriveConfig(length_m=length_km * 1000.0, fps=fps),
+                                   graph=graph, signals=signals)
+        except ValueError as e:
+            raise InputError(map_path, str(e)) from None
         odo = emulate_odometry(drive.poses, drive.timestamps, odometry, seed=seed + 2)
         cam = camera.camera()
         write_lanelet2(world.map, stage / "map.osm")
