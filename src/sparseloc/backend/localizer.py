@@ -45,8 +45,8 @@ class LocalizerConfig:
     window: int = 10
     costmap: str = "d+"
     costmap_config: CostMapConfig = field(default_factory=CostMapConfig)
-    lane_sigma_px: float = 2.0       # cost (px) of one standard deviation
-    lane_cauchy_k: float = 1.5       # Cauchy scale, in standard deviations
+    lane_sigma_px: float = 4.0       # cost (px) of one standard deviation
+    lane_cauchy_k: float = 3.0       # Cauchy scale, in standard deviations
     max_points: int = 300            # border points per frame (evenly subsampled)
     border_range: float = 45.0       # m
     image_margin: float = 10.0       # px: border points must project this far inside the image
