@@ -19,7 +19,7 @@ CFG = LocalizerConfig(costmap_config=CostMapConfig(scale=0.5))
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim") / "drive"
-    simulate_drive_dataset(out, seed=4, length_km=0.3, city=CityConfig(blocks_x=3, blocks_y=3),
+    simulate_drive_dataset(out, seed=1, length_km=0.3, city=CityConfig(blocks_x=3, blocks_y=3),
                            progress=False)
     seq = read_lyft_sequence(out)
     hd = read_lanelet2(seq.map_path, seq.map_origin)

@@ -134,3 +134,12 @@ def test_perception_set_and_preview(tmp_path, drive):
         r = run("simulate", "preview", src, "--out", tmp_path / name)
         assert r.exit_code == 0, r.output
         assert (tmp_path / name).stat().st_size > 10_000
+
+
+def test_perception_set_is_deterministic(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for out in (a, b):
+        assert run("simulate", "perception", "--out", out, "--images", 4, "--seed", 5).exit_code == 0
+    assert digest(a) == digest(b)
+    r = run("simulate", "perception", "--out", tmp_path / "c", "--images", 1)
+    assert r.exit_code == 2 and "at least 2" in r.output
