@@ -21,6 +21,9 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_map_index.py
+	$(PY) benchmarks/bench_costmap.py
+	$(PY) benchmarks/bench_render.py
+	$(PY) benchmarks/bench_backend.py
 
 clean-venv:
 	rm -rf $(VENV)
