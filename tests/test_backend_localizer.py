@@ -97,3 +97,52 @@ def test_empty_frames_and_bad_inputs(drive):
     small = PerceptionOutput(np.ones((3, 180, 320)) / 3, np.ones((180, 320)))
     with pytest.raises(ValueError, match="320x180"):
         loc.step(seq.timestamps[3], small, np.eye(4))
+
+
+def test_localize_cli_metrics_agree_with_evo(drive, tmp_path):
+    import json
+
+    from click.testing import CliRunner
+    from evo.core import metrics, sync
+    from evo.tools import file_interface
+
+    from sparseloc.cli import main
+
+    seq, hd, index = drive
+    out = tmp_path / "loc"
+    r = CliRunner().invoke(main, ["localize", "--sequence", str(seq.root), "--oracle", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    m = json.loads((out / "metrics.json").read_text())
+    for key in ("rmse", "mae"):
+        assert set(m[key]) == {"lon", "lat", "z", "yaw", "pitch", "roll"}
+    assert m["frames"] == len(seq) and m["max_lat"] >= m["mae"]["lat"]
+    ref = file_interface.read_tum_trajectory_file(str(out / "groundtruth.tum"))
+    est = file_interface.read_tum_trajectory_file(str(out / "trajectory.tum"))
+    ref, est = sync.associate_trajectories(ref, est)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    evo_rmse = ape.get_statistic(metrics.StatisticsType.rmse)
+    ours = np.sqrt(m["rmse"]["lon"] ** 2 + m["rmse"]["lat"] ** 2 + m["rmse"]["z"] ** 2)
+    assert evo_rmse == pytest.approx(ours, rel=1e-6)
+    rot = metrics.APE(metrics.PoseRelation.rotation_angle_deg)
+    rot.process_data((ref, est))
+    # the rotation angle bounds each Euler component of small errors
+    assert rot.get_statistic(metrics.StatisticsType.max) >= max(m["mae"]["yaw"], m["mae"]["pitch"]) - 1e-9
+    assert (out / "errors.png").stat().st_size > 10_000
+
+
+def test_localize_cli_bad_inputs(drive, tmp_path):
+    from click.testing import CliRunner
+
+    from sparseloc.cli import main
+
+    seq, _, _ = drive
+    r = CliRunner().invoke(main, ["localize", "--sequence", str(tmp_path / "nope"), "--oracle", "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "error:" in r.output and "Traceback" not in r.output
+    r = CliRunner().invoke(main, ["localize", "--sequence", str(seq.root), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "--oracle or --checkpoint" in r.output
+    empty = tmp_path / "empty.osm"
+    empty.write_text("")
+    r = CliRunner().invoke(main, ["localize", "--sequence", str(seq.root), "--map", str(empty), "--oracle",
+                                  "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "file is empty" in r.output
