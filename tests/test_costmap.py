@@ -94,7 +94,7 @@ def test_sample_interpolates_at_integer_pixels(frame):
     m = costmap_from_array(img, cap=20.0)
     np.testing.assert_array_equal(m.dense(), img.astype(float))
     for kind in ("d", "d+"):
-        m = build_costmap(frame[1], kind, CostMapConfig())
+        m = build_costmap(frame[1], kind, CostMapConfig(scale=1.0))   # full resolution: grid = pixels
         np.testing.assert_array_equal(m.dense(), m.cost_grid.astype(float))
 
 
@@ -210,12 +210,12 @@ def test_dplus_border_contains_lane_edges(clean_frame, frame):
 
 def test_d_border_is_the_argmax_edges(frame):
     _, perception = frame
-    m = costmap_d(perception)
+    m = costmap_d(perception, CostMapConfig(scale=1.0))   # full resolution: border = pixels
     labels = np.argmax(perception.probs, axis=0)
     _, expected = edge_pairs(labels)
     np.testing.assert_array_equal(m.border, expected)
     # capped distance transform of that border (before the light blur)
-    raw = costmap_d(perception, CostMapConfig(smooth_sigma=0.0))
+    raw = costmap_d(perception, CostMapConfig(scale=1.0, smooth_sigma=0.0))
     ref = np.minimum(cv2.distanceTransform((~expected).astype(np.uint8), cv2.DIST_L2,
                                            cv2.DIST_MASK_PRECISE), 20.0)
     np.testing.assert_allclose(raw.cost_grid, ref, atol=1e-5)

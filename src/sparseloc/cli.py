@@ -82,7 +82,6 @@ def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lig
     from pathlib import Path
 
     from .backend.localizer import LocalizerConfig
-    from .costmap import CostMapConfig
     from .datasets import read_lyft_sequence
     from .maps import MapIndex, read_lanelet2
     from .run import OraclePerception, localize_sequence, write_results
@@ -97,8 +96,7 @@ def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lig
         raise InputError(sequence, "no map.osm in the sequence: pass --map MAP.osm")
     hd = read_lanelet2(mp, seq.map_origin if map_path is None else None)
     index = MapIndex(hd)
-    cfg = LocalizerConfig(window=window, costmap=costmap.lower(), use_lights=not no_lights,
-                          costmap_config=CostMapConfig(scale=0.5))
+    cfg = LocalizerConfig(window=window, costmap=costmap.lower(), use_lights=not no_lights)
     perception = OraclePerception(seq, index, seed=seed)
     res = localize_sequence(seq, hd, perception, cfg, seed=seed)
     if res.odometry_emulated:

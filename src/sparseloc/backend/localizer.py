@@ -61,7 +61,7 @@ class LocalizerConfig:
     iterations: int = 2              # smoother updates per frame
     relinearize_threshold: float = 0.005
     odometry_sigma: tuple[float, ...] | None = None   # per step [ω (3) rad, v (3) m]; None: from the data
-    estimate_scale: bool = False     # estimate the wheel-odometry scale (tyre radius) online
+    estimate_scale: bool = True      # estimate the wheel-odometry scale (tyre radius) online
     scale_prior_sigma: float = 0.03  # prior on that scale around 1
     missing_odometry_sigma: tuple[float, ...] = (0.05, 0.05, 0.3, 5.0, 2.0, 0.5)
 

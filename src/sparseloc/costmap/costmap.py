@@ -67,9 +67,14 @@ class CostMapConfig:
     Attributes:
         cap: distance-transform cap; the cost far from borders and outside the image.
         combine: D+ combination of distance and probabilities, one of :data:`COMBINE_MODES`
-            (see the module docstring). Provisional default; to be chosen by measurement.
+            (see the module docstring). Default ``"dist"``, chosen by measurement: single-frame
+            success at ±0.5 m/±2.5° on oracle perception of a 2.6 km drive (100 frames, 100
+            trials each) was 54 % for dist, 53 % for dist_conf and for dist_plus_prob, 43 % for
+            D; at ±1.0 m/±7.5°: 19 %, 16 %, 14 % (D: 19 %). The probability terms did not help,
+            so the simplest mode stays.
         lane_prob_min: D+ keeps only border pixels with P(direct) + P(alternative) >= this.
-        scale: build resolution as a fraction of the image's, in (0, 1].
+        scale: build resolution as a fraction of the image's, in (0, 1]. Default 0.5: meets
+            the 2 ms budget (full resolution takes 3.5–5 ms), costs within ~0.5 px.
         smooth_sigma: Gaussian blur of the final cost (0: none).
         prob_weight: λ of ``"dist_plus_prob"``.
         conf_offset: δ of ``"dist_conf"``.
@@ -80,9 +85,9 @@ class CostMapConfig:
     """
 
     cap: float = 20.0
-    combine: str = "dist_conf"
+    combine: str = "dist"
     lane_prob_min: float = 0.2
-    scale: float = 1.0
+    scale: float = 0.5
     smooth_sigma: float = 1.0
     prob_weight: float = 0.05
     conf_offset: float = 0.0
