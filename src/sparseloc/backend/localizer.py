@@ -52,6 +52,9 @@ class LocalizerConfig:
     image_margin: float = 10.0       # px: border points must project this far inside the image
                                      # (the cost map ramps to its cap outside: points near the edge
                                      # would be pulled into the image)
+    occlusion_px: float = 6.0        # drop border points that project farther than this from any
+                                     # drivable pixel: something (a car) hides the road there, and
+                                     # its outline would pull the hidden points onto it
     effective_points: float = 30.0   # border points are correlated: the frame counts as this many
                                      # independent ones (each residual weighs sqrt(this / M))
     light_range: float = 80.0        # m
@@ -237,6 +240,8 @@ class Localizer:
         near = np.linalg.norm(vis.points[:, :2] - self.camera.T_world_camera(guess.matrix())[:2, 3], axis=1) \
             <= cfg.border_range if len(vis.points) else np.zeros(0, bool)
         pts = vis.points[near]
+        if len(pts) and cfg.occlusion_px > 0:
+            pts = pts[self._on_road(pts, guess, perception, cfg.occlusion_px)]
         if len(pts):
             cm = build_costmap(perception, cfg.costmap, cfg.costmap_config)
             if cm.border.any():
@@ -252,6 +257,27 @@ class Localizer:
                 light_fs.append(light_factor(X(k), by_id[a.light_id].center, a.center, a.center_var,
                                              self.camera, cfg.light_cauchy_k))
         return lane_f, n_pts, light_fs
+
+    def _on_road(self, pts: np.ndarray, T: gtsam.Pose3, perception: PerceptionOutput, max_px: float) -> np.ndarray:
+        """(M,) bool: points whose projection lies within ``max_px`` of drivable area."""
+        dist, sc = road_distance(perception)
+        uv = self.camera.project(pts, T.matrix()).uv * sc
+        h, w = dist.shape
+        iu = np.clip(np.round(uv[:, 0]).astype(int), 0, w - 1)
+        iv = np.clip(np.round(uv[:, 1]).astype(int), 0, h - 1)
+        return dist[iv, iu] <= max_px * sc
+
+
+def road_distance(perception: PerceptionOutput, scale: float = 0.5) -> tuple[np.ndarray, float]:
+    """Distance (px of a ``scale`` grid) of every pixel to the nearest drivable (arg-max direct
+    or alternative) pixel, and the scale."""
+    import cv2
+
+    lane = (perception.probs[0] + perception.probs[1]) > perception.probs[2]
+    w, h = perception.size
+    small = cv2.resize(lane.astype(np.uint8), (max(1, round(w * scale)), max(1, round(h * scale))),
+                       interpolation=cv2.INTER_NEAREST)
+    return cv2.distanceTransform((1 - small).astype(np.uint8), cv2.DIST_L2, 3), scale
 
 
 def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception: PerceptionOutput,
