@@ -1,8 +1,7 @@
-import gtsam
 import numpy as np
 import pytest
 
-from sparseloc.geometry import as_pose3, inverse, pose_error, rot_to_ypr
+from sparseloc.geometry import as_pose3, pose_error, rot_to_ypr
 from sparseloc.sim.city import CityConfig, generate_city
 from sparseloc.sim.drive import FRONT_OVERHANG, DriveConfig, simulate_drive
 from sparseloc.sim.lanegraph import LaneGraph

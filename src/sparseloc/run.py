@@ -19,7 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .backend.localizer import DEFAULT_PRIOR_SIGMA, Localizer, LocalizerConfig
-from .datasets import read_lyft_sequence, read_odometry_model
+from .datasets import read_odometry_model
 from .datasets.sequence import Odometry, Sequence
 from .errors import InputError
 from .evaluation import trajectory_metrics, write_tum

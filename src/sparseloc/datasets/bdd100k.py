@@ -15,7 +15,6 @@ drivable mask is single-channel uint8: 0 direct drivable, 1 alternative drivable
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import struct
@@ -26,6 +25,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from .jsonfile import read_json
 
 TRAFFIC_LIGHT = "traffic light"
 LIGHT_COLORS = ("G", "Y", "R", "NA")
@@ -174,13 +174,7 @@ def _parse_lights(path: Path, i: int, labels) -> tuple[np.ndarray, np.ndarray, n
 def _load_frames(path: Path) -> list:
     if not path.is_file():
         raise InputError(path, "detection labels file not found")
-    try:
-        with open(path, encoding="utf-8") as f:
-            frames = json.load(f)
-    except json.JSONDecodeError as e:
-        raise InputError(path, f"malformed JSON ({e})") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(path, f"cannot read labels: {e}") from None
+    frames = read_json(path, "labels")
     if not isinstance(frames, list):
         raise InputError(path, "det labels must be a JSON list of frames")
     return frames

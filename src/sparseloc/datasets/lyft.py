@@ -14,7 +14,6 @@ to the dataset folder), and ``odometry.txt`` beside the tables' folder.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from .jsonfile import read_json
 from ..geometry import PinholeCamera
 from ..maps import GeoOrigin
 from ..geometry import pose_matrix
@@ -46,13 +46,7 @@ _MAX_LISTED = 5
 
 def _load_table(json_dir: Path, name: str) -> list[dict]:
     path = json_dir / f"{name}.json"
-    try:
-        with open(path, encoding="utf-8") as f:
-            table = json.load(f)
-    except json.JSONDecodeError as e:
-        raise InputError(path, f"malformed JSON ({e})") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(path, f"cannot read table: {e}") from None
+    table = read_json(path, "table")
     if not isinstance(table, list) or not all(isinstance(r, dict) for r in table):
         raise InputError(path, "a table must be a JSON list of records (objects)")
     for i, rec in enumerate(table):

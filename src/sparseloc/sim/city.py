@@ -209,7 +209,7 @@ class _Builder:
 
 def _build_street(bld: _Builder, st: _Street) -> dict:
     """Lines, lanelets, ground, parking and sidewalk of one street; returns its line ids."""
-    cfg, rng = bld.cfg, bld.rng
+    rng = bld.rng
     w = st.w
     centre_color = "yellow" if bld.yellow_centre else "white"
     n_total = st.nf + st.nb
