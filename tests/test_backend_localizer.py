@@ -146,3 +146,23 @@ def test_localize_cli_bad_inputs(drive, tmp_path):
     r = CliRunner().invoke(main, ["localize", "--sequence", str(seq.root), "--map", str(empty), "--oracle",
                                   "--out", str(tmp_path / "o")])
     assert r.exit_code == 2 and "file is empty" in r.output
+
+
+def test_sequence_without_odometry_gets_it_emulated(drive, tmp_path):
+    import shutil
+
+    from click.testing import CliRunner
+
+    from sparseloc.cli import main
+
+    seq, _, _ = drive
+    copy = tmp_path / "noodo"
+    shutil.copytree(seq.root, copy)
+    (copy / "odometry.txt").unlink()
+    r = CliRunner().invoke(main, ["localize", "--sequence", str(copy), "--oracle", "--out", str(tmp_path / "o")])
+    assert r.exit_code == 0, r.output
+    assert "emulated it from the ground-truth poses" in r.output
+    import json
+
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert m["odometry_emulated"] is True and m["mae"]["lat"] < 0.3
