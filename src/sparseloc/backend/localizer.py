@@ -42,7 +42,7 @@ S = gtsam.symbol("s", 0)   # the wheel-odometry scale
 class LocalizerConfig:
     """Back-end knobs; defaults chosen by measurement on simulated drives (see the README)."""
 
-    window: int = 10
+    window: int = 10                 # 5, 10 and 20 measured the same on a 2.6 km tuning drive
     costmap: str = "d+"
     costmap_config: CostMapConfig = field(default_factory=CostMapConfig)
     lane_sigma_px: float = 4.0       # cost (px) of one standard deviation
@@ -61,7 +61,7 @@ class LocalizerConfig:
     light_cauchy_k: float = 3.0
     matcher: MatcherConfig = field(default_factory=MatcherConfig)
     use_lights: bool = True
-    iterations: int = 2              # smoother updates per frame
+    iterations: int = 1              # smoother updates per frame (a second changed nothing measurable)
     relinearize_threshold: float = 0.005
     odometry_sigma: tuple[float, ...] | None = None   # per step [ω (3) rad, v (3) m]; None: from the data
     estimate_scale: bool = True      # estimate the wheel-odometry scale (tyre radius) online
