@@ -1,1 +1,11 @@
-"""backend stage (arrives with its issue)."""
+"""Back end: factors, the sliding-window localizer and the single-frame localizer."""
+
+from .localizer import (
+    DEFAULT_PRIOR_SIGMA,
+    Localizer,
+    LocalizerConfig,
+    PoseEstimate,
+    localize_single_frame,
+)
+
+__all__ = ["DEFAULT_PRIOR_SIGMA", "Localizer", "LocalizerConfig", "PoseEstimate", "localize_single_frame"]

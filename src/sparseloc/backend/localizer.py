@@ -21,7 +21,6 @@ from ..perception import PerceptionOutput
 from .factors import (
     lane_border_error,
     lane_border_factor,
-    light_error,
     light_factor,
     odometry_factor,
     scaled_odometry_factor,
@@ -125,7 +124,6 @@ class Localizer:
         self._k = -1
         self._smoother = None
         self._last_pose: gtsam.Pose3 | None = None
-        self._last_time: float | None = None
 
     # -- set-up -------------------------------------------------------------------------------
     def initialize(self, timestamp: float, T_world_vehicle, sigma: np.ndarray = DEFAULT_PRIOR_SIGMA) -> None:
@@ -144,7 +142,6 @@ class Localizer:
         self._k = -1
         self._prior = (as_pose3(T), sigma)
         self._last_pose = as_pose3(T)
-        self._last_time = float(timestamp)
         self._pending_first = True
         self.scale = 1.0
 
@@ -223,7 +220,6 @@ class Localizer:
         for f in ([lane_f] if lane_f is not None else []) + light_fs:
             cost += 2.0 * f.error(est)
         self._last_pose = T
-        self._last_time = float(timestamp)
         if cfg.estimate_scale:
             self.scale = float(est.atDouble(S))
         return PoseEstimate(float(timestamp), T.matrix(), np.asarray(cov), n_pts, n_lights, float(cost))
@@ -237,9 +233,8 @@ class Localizer:
         vis = self.index.visible(guess.matrix(), self.camera, max_range=max(cfg.border_range, cfg.light_range),
                                  margin=cfg.image_margin)
         lane_f, n_pts = None, 0
-        near = np.linalg.norm(vis.points[:, :2] - self.camera.T_world_camera(guess.matrix())[:2, 3], axis=1) \
-            <= cfg.border_range if len(vis.points) else np.zeros(0, bool)
-        pts = vis.points[near]
+        cam_xy = self.camera.T_world_camera(guess.matrix())[:2, 3]
+        pts = vis.points[np.linalg.norm(vis.points[:, :2] - cam_xy, axis=1) <= cfg.border_range]
         if len(pts) and cfg.occlusion_px > 0:
             pts = pts[self._on_road(pts, guess, perception, cfg.occlusion_px)]
         if len(pts):
@@ -311,5 +306,4 @@ def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception:
     return T.matrix(), float(np.sum(r**2)), len(pts)
 
 
-__all__ = ["DEFAULT_PRIOR_SIGMA", "Localizer", "LocalizerConfig", "PoseEstimate", "localize_single_frame",
-           "light_error"]
+__all__ = ["DEFAULT_PRIOR_SIGMA", "Localizer", "LocalizerConfig", "PoseEstimate", "localize_single_frame"]
