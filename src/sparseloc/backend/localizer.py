@@ -8,6 +8,7 @@ marginalises older ones. The newest pose comes out with its 6×6 marginal covari
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import gtsam
@@ -277,32 +278,43 @@ def road_distance(perception: PerceptionOutput, scale: float = 0.5) -> tuple[np.
 
 def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception: PerceptionOutput,
                           T_init, config: LocalizerConfig = LocalizerConfig(),
-                          max_iterations: int = 30) -> tuple[np.ndarray, float, int]:
+                          max_iterations: int = 30,
+                          stages: tuple[tuple[float, float], ...] = ((60.0, 8.0), (0.0, 0.0)),
+                          prior_sigma: np.ndarray | None = None) -> tuple[np.ndarray, float, int]:
     """Relocalize one image with lane borders only (PAPER Table I): no odometry, no lights.
 
-    A very weak prior at the initial pose keeps the unobserved direction (longitudinal on a
-    straight road) from drifting. Returns (pose (4,4), final cost, number of border points).
+    Coarse to fine: each stage ``(cap px, sigma px)`` (0 = the config's) builds the cost map
+    with that cap and optimises from the previous stage's pose; a wide cap first widens the
+    basin of convergence, the config's cap then gives the accuracy. A very weak prior at the
+    initial pose keeps the unobserved direction (longitudinal on a straight road) from drifting;
+    ``prior_sigma`` (6,) [ω rad, v m] replaces it when the start's uncertainty is known.
+    Returns (pose (4,4), final cost, number of border points of the last stage).
     """
+    prior = np.array([0.5, 0.5, 0.5, 5.0, 5.0, 5.0]) if prior_sigma is None else np.asarray(prior_sigma, float)
     cfg = config
     T0 = as_pose3(T_init)
-    vis = hd_index.visible(T0.matrix(), camera, max_range=cfg.border_range, margin=cfg.image_margin)
-    if not len(vis.points):
-        return T0.matrix(), float("nan"), 0
-    cm = build_costmap(perception, cfg.costmap, cfg.costmap_config)
-    pts = vis.points[subsample(len(vis.points), cfg.max_points)]
-    graph = gtsam.NonlinearFactorGraph()
-    graph.add(lane_border_factor(X(0), pts, camera, cm.sample, cm.cap, cfg.lane_sigma_px, cfg.lane_cauchy_k))
-    graph.add(gtsam.PriorFactorPose3(X(0), T0, gtsam.noiseModel.Diagonal.Sigmas(
-        np.array([0.5, 0.5, 0.5, 5.0, 5.0, 5.0]))))
-    init = gtsam.Values()
-    init.insert(X(0), T0)
-    # diagonal (Marquardt) damping: the pose directions differ in scale by orders of magnitude,
-    # and plain λ·I damping stalls on them
-    params = gtsam.LevenbergMarquardtParams.CeresDefaults()
-    params.setMaxIterations(max_iterations)
-    result = gtsam.LevenbergMarquardtOptimizer(graph, init, params).optimize()
-    T = result.atPose3(X(0))
-    r, _ = lane_border_error(T, pts, camera, cm.sample, cm.cap, cfg.lane_sigma_px, cfg.lane_cauchy_k)
+    T = T0
+    r = np.zeros(0)
+    pts = np.zeros((0, 3))
+    for cap, sigma in stages:
+        vis = hd_index.visible(T.matrix(), camera, max_range=cfg.border_range, margin=cfg.image_margin)
+        if not len(vis.points):
+            return T.matrix(), float("nan"), 0
+        cm_cfg = dataclasses.replace(cfg.costmap_config, cap=cap) if cap else cfg.costmap_config
+        sig = sigma or cfg.lane_sigma_px
+        cm = build_costmap(perception, cfg.costmap, cm_cfg)
+        pts = vis.points[subsample(len(vis.points), cfg.max_points)]
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(lane_border_factor(X(0), pts, camera, cm.sample, cm.cap, sig, cfg.lane_cauchy_k))
+        graph.add(gtsam.PriorFactorPose3(X(0), T0, gtsam.noiseModel.Diagonal.Sigmas(prior)))
+        init = gtsam.Values()
+        init.insert(X(0), T)
+        # diagonal (Marquardt) damping: the pose directions differ in scale by orders of
+        # magnitude, and plain λ·I damping stalls on them
+        params = gtsam.LevenbergMarquardtParams.CeresDefaults()
+        params.setMaxIterations(max_iterations)
+        T = gtsam.LevenbergMarquardtOptimizer(graph, init, params).optimize().atPose3(X(0))
+        r, _ = lane_border_error(T, pts, camera, cm.sample, cm.cap, sig, cfg.lane_cauchy_k)
     return T.matrix(), float(np.sum(r**2)), len(pts)
 
 

@@ -51,10 +51,12 @@ def single_frame_trials(frames, index, camera, config: LocalizerConfig, noise_m:
     """Run ``trials`` relocalizations over ``frames`` (list of (T_gt (4,4), PerceptionOutput)),
     cycling through the frames; returns the Table I row."""
     D = perturbations(trials, noise_m, noise_deg, seed)
+    # the start's uncertainty is known: uniform ±a has σ = a/√3 (a prior a user's GNSS/IMU gives)
+    prior = np.concatenate([np.full(3, np.radians(noise_deg)), np.full(3, noise_m)]) / np.sqrt(3.0)
     errs, ok = [], []
     for i in tqdm(range(trials), desc=f"single frame ±{noise_m} m/±{noise_deg}°", disable=not progress):
         T_gt, per = frames[i % len(frames)]
-        T, _, n = localize_single_frame(index, camera, per, T_gt @ D[i], config)
+        T, _, n = localize_single_frame(index, camera, per, T_gt @ D[i], config, prior_sigma=prior)
         e = pose_error(T_gt, T)
         good = bool(n > 0 and abs(e.lat) < SUCCESS_LAT_M and abs(np.degrees(e.yaw)) < SUCCESS_YAW_DEG)
         ok.append(good)

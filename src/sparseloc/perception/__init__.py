@@ -1,4 +1,5 @@
-"""Perception: evidential multi-task network (arrives with its issue) and its output type."""
+"""Perception: the output type every stage reads (here), evidential losses (``losses``), calibration
+metrics (``calibration``) and the network. Submodules import torch; this package itself does not."""
 
 from .output import ALTERNATIVE, BACKGROUND, DIRECT, NUM_CLASSES, Detections, PerceptionOutput
 
