@@ -1,0 +1,250 @@
+"""Heads: the semantic (drivable-area) head and the evidential (NIG) Faster R-CNN box head.
+
+Semantic head (Seamless-Scene-Segmentation style, simplified): every FPN level → a small conv
+block (3×3 conv, BatchNorm, ReLU; ``convs_per_level`` times) → bilinear upsampling to the
+stride-4 level's size → concatenation → 3×3 conv block → 1×1 classifier → bilinear upsampling to
+the input size → ReLU (``evidential``: evidence e ≥ 0, Dirichlet α = e + 1) or nothing
+(``softmax``: logits for the cross-entropy twin).
+
+Box head: torchvision ``RoIHeads`` with a box predictor that outputs, per RoI, the class logits
+(background, traffic light) and a class-agnostic Normal-Inverse-Gamma NIG(γ, υ, α, β) for each of
+the four *encoded* box coordinates (dx, dy, dw, dh of ``BoxCoder``, weights (10, 10, 5, 5)).
+Constraints by softplus: υ = softplus(·) + ε, α = softplus(·) + 1 + ε, β = softplus(·) + ε.
+
+Training loss (positives only, mean over positive RoIs and coordinates):
+``NLL_StudentT(y | γ, υ, α, β) + λ · |y − γ| · (2υ + α)`` with λ = ``nig_lambda`` (0.04).
+
+Eval: boxes = ``BoxCoder.decode(γ)``; variances in the encoded space, aleatoric β/(α−1) and
+epistemic β/(υ(α−1)), are mapped to pixels by first-order propagation through the decoding
+(x1 = cx + w·dx/wx − ½ w·exp(dh/ww) …, coordinates independent):
+``Var(x1) = Var(x2) = (w/wx)²·σ²_dx + (½ w'/ww)²·σ²_dw`` with w the proposal width and w' the
+decoded width; likewise for y with h, wy, wh. Clipping to the image leaves the variances as they
+are. The covariance between x1 and x2 is dropped (only per-coordinate variances are reported).
+"""
+
+from __future__ import annotations
+
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torchvision.models.detection.roi_heads import RoIHeads
+from torchvision.ops import boxes as box_ops
+
+from .losses import evidential_regression_loss
+
+EPS = 1e-6
+
+
+class SemanticHead(nn.Module):
+    """Drivable-area head.
+
+    Args:
+        in_channels: FPN channels.
+        num_levels: number of FPN levels read (the first is the finest, stride 4).
+        channels: width of each per-level conv block.
+        num_classes: K.
+        mode: ``"evidential"`` (ReLU output) or ``"softmax"`` (logits).
+        convs_per_level: 3×3 conv blocks per level.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        num_levels: int,
+        channels: int,
+        num_classes: int,
+        mode: str = "evidential",
+        convs_per_level: int = 1,
+    ):
+        super().__init__()
+        if mode not in ("evidential", "softmax"):
+            raise ValueError(f"semantic head: unknown mode {mode!r}")
+        self.mode = mode
+
+        def block(cin: int, cout: int) -> nn.Sequential:
+            return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+        self.levels = nn.ModuleList(
+            nn.Sequential(*[block(in_channels if j == 0 else channels, channels) for j in range(convs_per_level)])
+            for _ in range(num_levels)
+        )
+        self.fuse = block(num_levels * channels, channels)
+        self.classifier = nn.Conv2d(channels, num_classes, 1)
+
+    def forward(self, features: list[Tensor], image_size: tuple[int, int]) -> Tensor:
+        """Args:
+            features: FPN levels, finest first, each (B,C,H_l,W_l).
+            image_size: (H, W) of the network input.
+        Returns: (B,K,H,W) evidence ≥ 0 (``evidential``) or logits (``softmax``).
+        """
+        size = features[0].shape[-2:]
+        ups = []
+        for feat, level in zip(features, self.levels):
+            y = level(feat)
+            if y.shape[-2:] != size:
+                y = F.interpolate(y, size=size, mode="bilinear", align_corners=False)
+            ups.append(y)
+        out = self.classifier(self.fuse(torch.cat(ups, dim=1)))
+        out = F.interpolate(out, size=image_size, mode="bilinear", align_corners=False)
+        return F.relu(out) if self.mode == "evidential" else out
+
+
+class NIGBoxPredictor(nn.Module):
+    """Class logits + a class-agnostic NIG per encoded box coordinate.
+
+    Args:
+        in_channels: RoI feature size (``TwoMLPHead`` representation size).
+        num_classes: including background (2: background, traffic light).
+    """
+
+    def __init__(self, in_channels: int, num_classes: int = 2):
+        super().__init__()
+        self.cls_score = nn.Linear(in_channels, num_classes)
+        self.gamma = nn.Linear(in_channels, 4)
+        self.nu = nn.Linear(in_channels, 4)
+        self.alpha = nn.Linear(in_channels, 4)
+        self.beta = nn.Linear(in_channels, 4)
+
+    def forward(self, x: Tensor) -> tuple[Tensor, tuple[Tensor, Tensor, Tensor, Tensor]]:
+        """Args: x (R,in_channels) (or (R,C,1,1)). Returns class logits (R,num_classes) and
+        (γ, υ, α, β), each (R,4), with υ > 0, α > 1, β > 0."""
+        x = x.flatten(start_dim=1)
+        nu = F.softplus(self.nu(x)) + EPS
+        alpha = F.softplus(self.alpha(x)) + 1.0 + EPS
+        beta = F.softplus(self.beta(x)) + EPS
+        return self.cls_score(x), (self.gamma(x), nu, alpha, beta)
+
+
+def nig_box_loss(
+    nig: tuple[Tensor, Tensor, Tensor, Tensor], targets: Tensor, positive: Tensor, lam: float
+) -> Tensor:
+    """Mean over positive RoIs and coordinates of NLL + λ·regulariser.
+
+    Args:
+        nig: (γ, υ, α, β), each (R,4).
+        targets: (R,4) encoded regression targets.
+        positive: (R,) bool, RoIs matched to a ground-truth box.
+        lam: regulariser weight.
+    Returns: scalar; 0 (still attached to the graph) when there is no positive.
+    """
+    gamma, nu, alpha, beta = (t[positive] for t in nig)
+    y = targets[positive]
+    if y.numel() == 0:
+        return sum(t.sum() for t in nig) * 0.0
+    return evidential_regression_loss(y, gamma, nu, alpha, beta, lambda_det=lam)
+
+
+def nig_pixel_variances(
+    nig: tuple[Tensor, Tensor, Tensor, Tensor], proposals: Tensor, weights: tuple[float, float, float, float],
+    clip: float,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Decode γ and propagate the NIG variances to pixel units (first order, see module doc).
+
+    Args:
+        nig: (γ, υ, α, β), each (R,4), in BoxCoder-encoded space.
+        proposals: (R,4) proposal boxes (x1, y1, x2, y2).
+        weights: BoxCoder weights (wx, wy, ww, wh).
+        clip: BoxCoder's ``bbox_xform_clip`` for dw, dh.
+    Returns: boxes (R,4), aleatoric (R,4) and epistemic (R,4) variances in px².
+    """
+    gamma, nu, alpha, beta = nig
+    wx, wy, ww, wh = weights
+    w = proposals[:, 2] - proposals[:, 0]
+    h = proposals[:, 3] - proposals[:, 1]
+    cx = proposals[:, 0] + 0.5 * w
+    cy = proposals[:, 1] + 0.5 * h
+    dw = torch.clamp(gamma[:, 2] / ww, max=clip)
+    dh = torch.clamp(gamma[:, 3] / wh, max=clip)
+    pcx = gamma[:, 0] / wx * w + cx
+    pcy = gamma[:, 1] / wy * h + cy
+    pw = torch.exp(dw) * w
+    ph = torch.exp(dh) * h
+    boxes = torch.stack((pcx - 0.5 * pw, pcy - 0.5 * ph, pcx + 0.5 * pw, pcy + 0.5 * ph), dim=1)
+
+    def to_pixels(var: Tensor) -> Tensor:
+        vx = (w / wx) ** 2 * var[:, 0] + (0.5 * pw / ww) ** 2 * var[:, 2]
+        vy = (h / wy) ** 2 * var[:, 1] + (0.5 * ph / wh) ** 2 * var[:, 3]
+        return torch.stack((vx, vy, vx, vy), dim=1)
+
+    aleatoric = beta / (alpha - 1.0)
+    epistemic = aleatoric / nu
+    return boxes, to_pixels(aleatoric), to_pixels(epistemic)
+
+
+class EvidentialRoIHeads(RoIHeads):
+    """torchvision ``RoIHeads`` whose box predictor is a :class:`NIGBoxPredictor`.
+
+    Takes torchvision's constructor arguments, plus ``nig_lambda``. Only the box branch is used
+    (no masks or keypoints). Training returns ``{"loss_classifier", "loss_box_nig"}``; eval returns
+    per image ``{"boxes" (N,4), "scores" (N,), "labels" (N,), "var_aleatoric" (N,4),
+    "var_epistemic" (N,4)}``.
+    """
+
+    def __init__(self, *args, nig_lambda: float = 0.04, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.nig_lambda = nig_lambda
+
+    def forward(  # type: ignore[override]
+        self,
+        features: dict[str, Tensor],
+        proposals: list[Tensor],
+        image_shapes: list[tuple[int, int]],
+        targets: list[dict[str, Tensor]] | None = None,
+    ) -> tuple[list[dict[str, Tensor]], dict[str, Tensor]]:
+        """Args:
+            features: FPN levels ``{"0": (B,C,H_l,W_l), …}``.
+            proposals: per image (R_i,4) RPN proposals.
+            image_shapes: per image (H, W).
+            targets: per image ``{"boxes": (N,4) float, "labels": (N,) int64}`` (training).
+        """
+        if self.training:
+            if targets is None:
+                raise ValueError("EvidentialRoIHeads: targets are required in training")
+            proposals, _, labels, regression_targets = self.select_training_samples(proposals, targets)
+        feats = self.box_head(self.box_roi_pool(features, proposals, image_shapes))
+        class_logits, nig = self.box_predictor(feats)
+
+        if self.training:
+            labels_all = torch.cat(labels, dim=0)
+            reg_all = torch.cat(regression_targets, dim=0)
+            losses = {
+                "loss_classifier": F.cross_entropy(class_logits, labels_all),
+                "loss_box_nig": nig_box_loss(nig, reg_all, labels_all > 0, self.nig_lambda),
+            }
+            return [], losses
+        return self.postprocess(class_logits, nig, proposals, image_shapes), {}
+
+    def postprocess(
+        self,
+        class_logits: Tensor,
+        nig: tuple[Tensor, Tensor, Tensor, Tensor],
+        proposals: list[Tensor],
+        image_shapes: list[tuple[int, int]],
+    ) -> list[dict[str, Tensor]]:
+        """Per RoI score = highest foreground class probability (one foreground class here), then
+        clip to the image, score threshold, small-box removal, per-class NMS, top-k.
+
+        Args: class_logits (R,C); nig 4×(R,4); proposals per image (R_i,4); image_shapes (H, W).
+        """
+        counts = [len(p) for p in proposals]
+        boxes, var_a, var_e = nig_pixel_variances(
+            nig, torch.cat(proposals, dim=0), self.box_coder.weights, self.box_coder.bbox_xform_clip
+        )
+        probs = F.softmax(class_logits, dim=-1)
+        fg_scores, fg_labels = probs[:, 1:].max(dim=1)
+        fg_labels = fg_labels + 1
+        results = []
+        for b, s, l, va, ve, shape in zip(
+            boxes.split(counts), fg_scores.split(counts), fg_labels.split(counts),
+            var_a.split(counts), var_e.split(counts), image_shapes,
+        ):
+            b = box_ops.clip_boxes_to_image(b, shape)
+            keep = torch.where(s > self.score_thresh)[0]
+            keep = keep[box_ops.remove_small_boxes(b[keep], min_size=1e-2)]
+            keep = keep[box_ops.batched_nms(b[keep], s[keep], l[keep], self.nms_thresh)]
+            keep = keep[: self.detections_per_img]
+            results.append(
+                {"boxes": b[keep], "scores": s[keep], "labels": l[keep], "var_aleatoric": va[keep], "var_epistemic": ve[keep]}
+            )
+        return results

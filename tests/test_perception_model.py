@@ -1,0 +1,236 @@
+"""The evidential multi-task network: shapes, losses, uncertainty outputs, presets, weights files.
+
+Tiny variants (96×128 input, 16 FPN channels) keep every test at CPU speed."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+import torchvision
+from torchvision.models.detection._utils import BoxCoder
+
+from sparseloc.errors import InputError
+from sparseloc.perception.config import CONFIG_DIR, load_config, override
+from sparseloc.perception.heads import nig_pixel_variances
+from sparseloc.perception.losses import nig_nll
+from sparseloc.perception.model import EvidentialMultiTaskNet, to_perception_output
+
+H, W = 96, 128
+TINY = {
+    "input.height": H,
+    "input.width": W,
+    "fpn.channels": 16,
+    "semantic.channels": 8,
+    "roi.representation_size": 32,
+    "rpn.batch_size_per_image": 32,
+    "roi.batch_size_per_image": 32,
+    "rpn.post_nms_top_n_test": 50,
+}
+LOSS_KEYS = {"loss_objectness", "loss_rpn_box_reg", "loss_classifier", "loss_box_nig"}
+
+
+def tiny_cfg(**extra):
+    return override(load_config("cpu"), {**TINY, **extra})
+
+
+def make_batch(seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    images = torch.rand(2, 3, H, W, generator=g)
+    targets = [
+        {
+            "boxes": torch.tensor([[10.0, 10.0, 20.0, 35.0], [50.0, 20.0, 60.0, 45.0]]),
+            "labels": torch.tensor([1, 1]),
+            "drivable": torch.randint(0, 3, (H, W), generator=g),
+        },
+        {  # an image without traffic lights
+            "boxes": torch.zeros(0, 4),
+            "labels": torch.zeros(0, dtype=torch.int64),
+            "drivable": torch.randint(0, 3, (H, W), generator=g),
+        },
+    ]
+    return images, targets
+
+
+def build(seed: int = 0, **extra) -> EvidentialMultiTaskNet:
+    torch.manual_seed(seed)
+    return EvidentialMultiTaskNet(tiny_cfg(**extra))
+
+
+@pytest.fixture(scope="module")
+def model() -> EvidentialMultiTaskNet:
+    return build()
+
+
+def test_train_mode_losses_finite_and_gradients_reach_backbone(model):
+    model.train()
+    model.zero_grad()
+    images, targets = make_batch()
+    losses, evidence = model.forward_train(images, targets)
+    assert set(losses) == LOSS_KEYS  # no semantic_loss given in the evidential mode
+    assert evidence.shape == (2, 3, H, W) and (evidence >= 0).all()
+    assert all(torch.isfinite(v) and v.ndim == 0 for v in losses.values())
+    (sum(losses.values()) + evidence.mean()).backward()
+    stem = model.backbone.trunk.body[0][0].weight.grad
+    assert stem is not None and stem.abs().sum() > 0
+    nig = model.roi_heads.box_predictor
+    for layer in (nig.gamma, nig.nu, nig.alpha, nig.beta):
+        assert layer.weight.grad is not None and layer.weight.grad.abs().sum() > 0
+    assert set(model(images, targets)) == LOSS_KEYS
+
+
+def test_semantic_loss_callable_is_used():
+    calls = []
+
+    def loss(out, target):
+        calls.append((out.shape, target.shape, target.dtype))
+        return out.mean()
+
+    torch.manual_seed(0)
+    net = EvidentialMultiTaskNet(tiny_cfg(), semantic_loss=loss).train()
+    losses = net(*make_batch())
+    assert set(losses) == LOSS_KEYS | {"loss_semantic"}
+    assert calls == [((2, 3, H, W), (2, H, W), torch.int64)]
+
+
+def test_eval_outputs(model):
+    model.eval()
+    model.roi_heads.score_thresh = 0.0  # untrained scores hover near 0.5; keep them all
+    try:
+        with torch.no_grad():
+            results = model(make_batch()[0])
+    finally:
+        model.roi_heads.score_thresh = model.cfg.roi.score_thresh
+    assert len(results) == 2
+    for r in results:
+        assert r["evidence"].shape == (3, H, W) and (r["evidence"] >= 0).all()
+        n = len(r["boxes"])
+        assert 0 < n <= model.cfg.roi.detections_per_img
+        assert r["scores"].shape == (n,) and r["var_aleatoric"].shape == (n, 4) and r["var_epistemic"].shape == (n, 4)
+        assert (r["var_aleatoric"] > 0).all() and (r["var_epistemic"] > 0).all()
+        b = r["boxes"]
+        assert (b[:, 0] >= 0).all() and (b[:, 1] >= 0).all() and (b[:, 2] <= W).all() and (b[:, 3] <= H).all()
+        assert (b[:, 2] > b[:, 0]).all() and (b[:, 3] > b[:, 1]).all()
+        out = to_perception_output(r)
+        assert out.probs.shape == (3, H, W) and len(out.detections) == n
+        assert abs(out.probs.sum(0) - 1).max() < 1e-5 and (out.uncertainty > 0).all() and (out.uncertainty <= 1).all()
+
+
+def test_softmax_mode_gives_logits_and_cross_entropy():
+    net = build(**{"semantic.mode": "softmax"}).train()
+    images, targets = make_batch()
+    losses = net(images, targets)
+    assert set(losses) == LOSS_KEYS | {"loss_semantic"} and torch.isfinite(losses["loss_semantic"])
+    net.eval()
+    with torch.no_grad():
+        r = net(images)[0]
+    assert "evidence" not in r and r["logits"].shape == (3, H, W)
+    assert (r["logits"] < 0).any()  # raw logits, no ReLU
+    out = to_perception_output(r)
+    assert abs(out.probs.sum(0) - 1).max() < 1e-5
+
+
+def test_wrong_image_size_is_rejected(model):
+    model.eval()
+    with pytest.raises(ValueError, match="needs"):
+        model(torch.rand(1, 3, H + 32, W))
+
+
+def test_determinism_with_fixed_seed():
+    a, b = build(seed=3), build(seed=3)
+    for (ka, va), (kb, vb) in zip(a.state_dict().items(), b.state_dict().items()):
+        assert ka == kb and torch.equal(va, vb)
+    images, targets = make_batch()
+    a.train(), b.train()
+    torch.manual_seed(7)
+    la = a(images, targets)
+    torch.manual_seed(7)
+    lb = b(images, targets)
+    assert all(torch.equal(la[k], lb[k]) for k in la)
+    a.eval(), b.eval()
+    with torch.no_grad():
+        ra, rb = a(images), b(images)
+    assert all(torch.equal(ra[0][k], rb[0][k]) for k in ra[0])
+
+
+def test_presets_load_and_build():
+    cpu, paper = load_config("cpu"), load_config(CONFIG_DIR / "paper.toml")
+    assert (cpu.name, cpu.backbone.name, cpu.input.height, cpu.input.width) == ("cpu", "efficientnet_b0", 288, 512)
+    assert (paper.name, paper.backbone.name, paper.input.height, paper.input.width) == (
+        "paper", "efficientnet_b3", 720, 1280,
+    )
+    assert cpu.roi.nig_lambda == paper.roi.nig_lambda == 0.04
+    n_cpu = sum(p.numel() for p in EvidentialMultiTaskNet(cpu).parameters())
+    n_paper = sum(p.numel() for p in EvidentialMultiTaskNet(paper).parameters())
+    assert 3e6 < n_cpu < 8e6, n_cpu
+    assert 20e6 < n_paper < 40e6, n_paper
+
+
+def test_config_errors_name_the_file(tmp_path: Path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[perception.fpn]\nchanels = 8\n")
+    with pytest.raises(InputError, match="bad.toml.*chanels"):
+        load_config(bad)
+    with pytest.raises(InputError, match="nope.toml"):
+        load_config(tmp_path / "nope.toml")
+    odd = tmp_path / "odd.toml"
+    odd.write_text('[perception.semantic]\nmode = "sigmoid"\n')
+    with pytest.raises(InputError, match="odd.toml.*sigmoid"):
+        load_config(odd)
+
+
+def test_local_weights_missing_mismatched_and_valid(tmp_path: Path):
+    missing = tmp_path / "absent.pth"
+    with pytest.raises(InputError, match="absent.pth.*not found"):
+        build(**{"backbone.weights": str(missing)})
+
+    torch.manual_seed(11)
+    b1 = torchvision.models.efficientnet_b1(weights=None)
+    wrong = tmp_path / "b1.pth"
+    torch.save(b1.state_dict(), wrong)
+    with pytest.raises(InputError, match="b1.pth.*do not match"):
+        build(**{"backbone.weights": str(wrong)})
+
+    junk = tmp_path / "junk.pth"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="junk.pth"):
+        build(**{"backbone.weights": str(junk)})
+
+    torch.manual_seed(12)
+    b0 = torchvision.models.efficientnet_b0(weights=None)
+    good = tmp_path / "b0.pth"
+    torch.save(b0.state_dict(), good)
+    net = build(**{"backbone.weights": str(good)})
+    assert torch.equal(net.backbone.trunk.body[0][0].weight, b0.features[0][0].weight)
+    assert torch.equal(net.backbone.trunk.body[7][0].block[0][0].weight, b0.features[7][0].block[0][0].weight)
+
+    # a relative path in a preset is taken relative to the preset's folder
+    preset = tmp_path / "local.toml"
+    preset.write_text('[perception.backbone]\nname = "efficientnet_b0"\nweights = "b0.pth"\n')
+    assert load_config(preset).backbone.weights == str(good.resolve())
+
+
+def test_nig_nll_is_student_t():
+    torch.manual_seed(0)
+    y, gamma = torch.randn(20), torch.randn(20)
+    nu, alpha, beta = torch.rand(20) + 0.1, torch.rand(20) + 1.1, torch.rand(20) + 0.1
+    t = torch.distributions.StudentT(2 * alpha, gamma, torch.sqrt(beta * (1 + nu) / (nu * alpha)))
+    assert torch.allclose(nig_nll(y, gamma, nu, alpha, beta), -t.log_prob(y), atol=1e-5)
+
+
+def test_pixel_variances_are_first_order_propagation():
+    torch.manual_seed(0)
+    weights = (10.0, 10.0, 5.0, 5.0)
+    coder = BoxCoder(weights)
+    proposals = torch.tensor([[10.0, 20.0, 18.0, 40.0], [50.0, 5.0, 70.0, 15.0]], dtype=torch.float64)
+    gamma = 0.5 * torch.randn(2, 4, dtype=torch.float64)
+    nu, alpha, beta = (torch.rand(2, 4, dtype=torch.float64) + 1.1 for _ in range(3))
+    boxes, var_a, var_e = nig_pixel_variances((gamma, nu, alpha, beta), proposals, weights, coder.bbox_xform_clip)
+    assert torch.allclose(boxes, coder.decode_single(gamma, proposals))
+    for i in range(2):
+        jac = torch.autograd.functional.jacobian(lambda g: coder.decode_single(g[None], proposals[i : i + 1])[0], gamma[i])
+        sigma2 = beta[i] / (alpha[i] - 1)
+        expected = (jac**2) @ sigma2
+        assert torch.allclose(var_a[i], expected)
+        assert torch.allclose(var_e[i], (jac**2) @ (sigma2 / nu[i]))
