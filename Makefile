@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: test install clean-venv bench
+.PHONY: test install clean-venv bench demo
 
 $(STAMP): pyproject.toml Makefile
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -15,6 +15,12 @@ $(STAMP): pyproject.toml Makefile
 	@touch $(STAMP)
 
 install: $(STAMP)
+
+# Until the end-to-end reproduction lands: simulate a short drive and localize in it (oracle perception).
+demo: $(STAMP)
+	$(VENV)/bin/sparseloc simulate drive --out out/demo/drive --length-km 0.5 --seed 0 --overwrite
+	$(VENV)/bin/sparseloc localize --sequence out/demo/drive --oracle --out out/demo/localize
+	@echo "results: out/demo/localize (trajectory.tum, metrics.json, errors.png)"
 
 test: $(STAMP)
 	$(PY) -m pytest -q
