@@ -98,7 +98,7 @@ def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lig
     index = MapIndex(hd)
     cfg = LocalizerConfig(window=window, costmap=costmap.lower(), use_lights=not no_lights)
     perception = OraclePerception(seq, index, seed=seed)
-    res = localize_sequence(seq, hd, perception, cfg, seed=seed)
+    res = localize_sequence(seq, hd, perception, cfg, seed=seed, index=index)
     if res.odometry_emulated:
         click.echo("the sequence has no odometry: emulated it from the ground-truth poses "
                    "(velocity motion model, default noise)", err=True)

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Callable
 
 import cv2
+import gtsam
 import numpy as np
 from tqdm import tqdm
 
@@ -75,7 +76,12 @@ class LocalizationResult:
 def odometry_for(seq: Sequence, seed: int = 0) -> tuple[Odometry, OdometryModel, bool]:
     """The sequence's odometry and its noise model, or odometry emulated from the ground truth."""
     model_dict = read_odometry_model(seq.root / "odometry.txt") if (seq.root / "odometry.txt").exists() else None
-    model = OdometryModel(**{**model_dict, "alpha": tuple(model_dict["alpha"])}) if model_dict else OdometryModel()
+    model = OdometryModel()
+    if model_dict:   # the simulator's own model; another tool's header is ignored (default noise)
+        try:
+            model = OdometryModel(**{**model_dict, "alpha": tuple(model_dict["alpha"])})
+        except (TypeError, KeyError, ValueError):
+            pass
     if seq.odometry is not None:
         return seq.odometry, model, False
     if seq.T_world_vehicle is None:
@@ -94,7 +100,8 @@ def step_sigmas(odo: Odometry, model: OdometryModel) -> np.ndarray:
 def localize_sequence(seq: Sequence, hd, perception: Callable[[int, Path], PerceptionOutput] | None,
                       config: LocalizerConfig = LocalizerConfig(), *, seed: int = 0,
                       init_noise: np.ndarray | None = None, progress: bool = True,
-                      blackout: tuple[float, float] | None = None) -> LocalizationResult:
+                      blackout: tuple[float, float] | None = None,
+                      index: MapIndex | None = None) -> LocalizationResult:
     """Localize every frame of ``seq`` in ``hd``.
 
     Args:
@@ -103,6 +110,7 @@ def localize_sequence(seq: Sequence, hd, perception: Callable[[int, Path], Perce
             the prior (a GNSS fix); default DEFAULT_PRIOR_SIGMA / 2. Zero for an exact start.
         blackout: (start, end) seconds from the first frame without perception (a test of
             recovery).
+        index: a MapIndex of ``hd`` already built (else one is built).
     """
     if seq.T_world_vehicle is None:
         raise InputError(seq.root, "no ground-truth poses: an initial pose is needed (not supported yet)")
@@ -111,10 +119,8 @@ def localize_sequence(seq: Sequence, hd, perception: Callable[[int, Path], Perce
     rng = np.random.default_rng(seed)
     noise_sigma = DEFAULT_PRIOR_SIGMA / 2 if init_noise is None else np.asarray(init_noise, dtype=float)
     xi = rng.normal(size=6) * noise_sigma
-    import gtsam
-
     T0 = seq.T_world_vehicle[0] @ gtsam.Pose3.Expmap(xi).matrix()
-    loc = Localizer(hd, seq.camera, config)
+    loc = Localizer(hd, seq.camera, config, index)
     loc.initialize(seq.timestamps[0], T0, np.maximum(noise_sigma, 1e-3) * 2)
     # odometry steps by the frame they end at
     step_of = {round(float(t), 6): i for i, t in enumerate(odo.t_to)}
