@@ -29,7 +29,12 @@ def main() -> None:
     traffic lights only) from one camera and wheel odometry.
 
     The main job is `sparseloc localize`: a Lanelet2 map, a camera sequence with calibration and
-    odometry in, poses with covariances out. The commands below inspect the inputs.
+    odometry in, poses with covariances out. `simulate` makes such data (and perception training
+    sets) in the real formats; `map-info` inspects a map. Try `make demo`, or:
+
+    \b
+      sparseloc simulate drive --out drive --length-km 0.5
+      sparseloc localize --sequence drive --oracle --out result
     """
 
 
