@@ -117,6 +117,47 @@ def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lig
     click.echo(f"results in {out}")
 
 
+@main.command("train")
+@click.option("--data", "data_dir", required=True, type=click.Path(file_okay=False), metavar="DIR",
+              help="BDD100K-layout folder (real, or from `sparseloc simulate perception`).")
+@click.option("--preset", default="cpu", show_default=True, metavar="cpu|paper|FILE.toml",
+              help="Network preset (configs/<name>.toml) or a preset TOML file.")
+@click.option("--out", required=True, type=click.Path(file_okay=False), metavar="RUN",
+              help="Run folder for the checkpoint and metrics.")
+@click.option("--epochs", type=int, default=None, help="Total epochs (default: the preset's [train] epochs).")
+@click.option("--resume", is_flag=True, help="Continue RUN/checkpoint.pt up to --epochs.")
+@click.option("--seed", default=0, show_default=True, help="Seed of initialisation, shuffling and augmentation.")
+@click.option("--max-images", type=int, default=None, help="Use only the first N images of each split.")
+def train_cmd(data_dir, preset, out, epochs, resume, seed, max_images) -> None:
+    """Train the evidential perception network (drivable area + traffic lights).
+
+    \b
+    Reads (BDD100K layout):
+      DIR/images/100k/{train,val}/<name>.jpg
+      DIR/labels/det_20/det_{train,val}.json       'traffic light' boxes (box2d)
+      DIR/labels/drivable/masks/{train,val}/*.png  0 direct, 1 alternative, 2 background
+    The val split is optional (without it the validation columns are NaN).
+    \b
+    Writes:
+      RUN/checkpoint.pt   after every epoch (model, optimizer, epoch, preset); --resume
+                          continues it (with its own preset; --preset is then ignored)
+      RUN/metrics.csv     per epoch: mean training losses; val drivable mIoU, traffic-light
+                          AP50, ECE, ENCE
+      RUN/tb/             TensorBoard events (when tensorboard is installed)
+    """
+    from .perception.train import train
+
+    res = train(data_dir, preset, out, epochs=epochs, resume=resume, seed=seed,
+                max_images=max_images, progress=True)
+    m = res["metrics"]
+    if m:
+        click.echo(f"epoch {m['epoch']}: loss {m['train_loss']:.4f}  mIoU {m['val_miou']:.3f}  "
+                   f"AP50 {m['val_ap50']:.3f}  ECE {m['val_ece']:.3f}  ENCE {m['val_ence']:.3f}")
+    else:
+        click.echo(f"nothing to do: the checkpoint has {res['epoch']} epoch(s)")
+    click.echo(f"checkpoint in {res['checkpoint']}")
+
+
 @main.group()
 def simulate() -> None:
     """The proving ground: simulated cities (or a real Lanelet2 map), drives, odometry and

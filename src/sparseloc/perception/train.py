@@ -1,0 +1,441 @@
+"""Training of the evidential multi-task network on a BDD100K-layout folder (PAPER §1–§2).
+
+Loss: ``L = L_sem + 15 · L_det`` with ``L_det`` = RPN objectness + RPN box + RoI classification +
+NIG box loss (all from :class:`EvidentialMultiTaskNet`), and ``L_sem`` the evidential
+classification loss with ``λ_s = kl_annealing(iteration, iterations_per_epoch)`` (cross-entropy,
+ignore index 255, in the ``softmax`` mode).
+
+Training settings (optimizer AdamW) come from the preset file's top-level ``[train]`` table (keys
+of :class:`TrainConfig`; a ``[perception.train]`` table cannot be used because the perception
+config loader rejects unknown ``[perception.*]`` sections). Missing keys take the defaults below.
+
+What a run writes to ``out_dir``:
+
+- ``checkpoint.pt`` after every epoch, atomically (temp file + rename): ``format``, ``model``
+  (state dict), ``optimizer``, ``epoch`` (epochs done), ``iteration`` (optimizer steps done),
+  ``config`` (the :class:`PerceptionConfig` as a dict), ``train`` (the :class:`TrainConfig`),
+  ``semantic_classes``, ``detection_classes``, ``seed``;
+- ``metrics.csv``, one row per epoch (:data:`METRIC_COLUMNS`): mean training losses and the
+  validation metrics on the ``val`` split — drivable mIoU over direct + alternative (and per
+  class), traffic-light AP50, ECE (15 bins), ENCE (15 bins, box coordinates of detections matched
+  to a ground truth at IoU ≥ 0.5) — NaN where the split has no ``val`` folder;
+- TensorBoard event files in ``out_dir/tb`` when ``tensorboard`` imports.
+
+Determinism: the global torch RNG is reseeded from ``(seed, epoch)`` at the start of every epoch,
+the shuffle and the augmentation are seeded from ``(seed, epoch)``, so a resumed run repeats what
+an uninterrupted one would have done (on the same device).
+
+On CUDA the forward pass runs under ``torch.autocast`` (bfloat16 where supported, else float16
+with a gradient scaler); on CPU plain float32.
+
+TODO(ddp): multi-GPU DistributedDataParallel training (DistributedSampler, rank-0 checkpoint and
+metrics) is not implemented; this trainer uses one device.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import os
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import DataLoader
+
+from ..errors import InputError
+from .calibration import ECEAccumulator, ENCEAccumulator, SegmentationIoU, average_precision_50, box_iou
+from .config import CONFIG_DIR, PerceptionConfig, load_config
+from .data import DETECTION_CLASSES, IGNORE_INDEX, SEMANTIC_CLASSES, BddPerceptionDataset, collate
+from .losses import evidential_classification_loss, kl_annealing
+from .model import EvidentialMultiTaskNet, to_perception_output
+
+CHECKPOINT_FORMAT = "sparseloc.perception/1"
+CHECKPOINT_NAME = "checkpoint.pt"
+METRICS_NAME = "metrics.csv"
+DET_LOSS_KEYS = ("loss_objectness", "loss_rpn_box_reg", "loss_classifier", "loss_box_nig")
+LOSS_KEYS = ("loss", "loss_semantic", *DET_LOSS_KEYS)
+METRIC_COLUMNS = (
+    "epoch", "iteration", *(f"train_{k}" for k in LOSS_KEYS),
+    "val_miou", "val_iou_direct", "val_iou_alternative", "val_ap50", "val_ece", "val_ence",
+    "val_images", "seconds",
+)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings (preset ``[train]`` table)."""
+
+    epochs: int = 10
+    batch_size: int = 4
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    det_weight: float = 15.0  # λ of L = L_sem + λ · L_det (PAPER §1)
+    grad_clip: float = 10.0   # max gradient norm; 0 = off
+    num_workers: int = 0
+    val_batch_size: int = 4
+
+
+def load_train_config(preset: str | Path) -> TrainConfig:
+    """The ``[train]`` table of a preset (name or TOML path); defaults when it has none."""
+    path = Path(preset)
+    if path.suffix != ".toml" and not path.exists():
+        path = CONFIG_DIR / f"{preset}.toml"
+    if not path.is_file():
+        raise InputError(path, "perception preset not found")
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except tomllib.TOMLDecodeError as e:
+        raise InputError(path, f"not valid TOML: {e}") from e
+    return train_config_from(data.get("train", {}), path)
+
+
+def train_config_from(values: Mapping[str, Any] | TrainConfig | None, source=None) -> TrainConfig:
+    if values is None:
+        return TrainConfig()
+    if isinstance(values, TrainConfig):
+        return values
+    if not isinstance(values, Mapping):
+        raise InputError(source, "[train] must be a table")
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = set(values) - known
+    if unknown:
+        raise InputError(source, f"unknown key(s) {sorted(unknown)} in [train] (known: {sorted(known)})")
+    tc = TrainConfig(**values)
+    if tc.epochs < 1 or tc.batch_size < 1 or tc.lr <= 0 or tc.weight_decay < 0 or tc.val_batch_size < 1:
+        raise InputError(source, f"bad [train] values: {tc}")
+    return tc
+
+
+# --------------------------------------------------------------------------- config <-> dict
+
+
+def config_to_dict(cfg: PerceptionConfig) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def config_from_dict(d: Mapping[str, Any]) -> PerceptionConfig:
+    """Inverse of :func:`config_to_dict` (lists back to tuples)."""
+    from .config import _SECTIONS, _as_tuple
+
+    kwargs: dict[str, Any] = {"name": str(d.get("name", "checkpoint"))}
+    for key, cls in _SECTIONS.items():
+        if key in d:
+            kwargs[key] = cls(**{k: _as_tuple(list(v) if isinstance(v, tuple) else v)
+                                 for k, v in dict(d[key]).items()})
+    return PerceptionConfig(**kwargs)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _atomic_save(obj: Any, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _seed_for(seed: int, epoch: int) -> int:
+    return (int(seed) * 1_000_003 + int(epoch) * 7919) % (2**63 - 1)
+
+
+def semantic_loss(cfg: PerceptionConfig, semantic: torch.Tensor, drivable: torch.Tensor,
+                  lambda_kl: float) -> torch.Tensor:
+    """L_sem: evidential loss (evidential mode) or cross-entropy (softmax mode), in float32."""
+    semantic = semantic.float()
+    if cfg.semantic.mode == "evidential":
+        return evidential_classification_loss(semantic, drivable, lambda_kl, ignore_index=IGNORE_INDEX)[0]
+    return F.cross_entropy(semantic, drivable, ignore_index=IGNORE_INDEX)
+
+
+def training_step_losses(model: EvidentialMultiTaskNet, images, targets, lambda_kl: float,
+                         det_weight: float) -> dict[str, torch.Tensor]:
+    """All loss terms of one batch plus ``loss`` = L_sem + det_weight · L_det."""
+    losses, semantic = model.forward_train(images, targets)
+    drivable = torch.stack([t["drivable"] for t in targets]).long()
+    losses = {k: losses[k].float() for k in DET_LOSS_KEYS}
+    losses["loss_semantic"] = semantic_loss(model.cfg, semantic, drivable, lambda_kl)
+    losses["loss"] = losses["loss_semantic"] + det_weight * sum(losses[k] for k in DET_LOSS_KEYS)
+    return losses
+
+
+def _resolve_preset(preset) -> tuple[PerceptionConfig, TrainConfig | None]:
+    if isinstance(preset, PerceptionConfig):
+        return preset, None
+    return load_config(preset), load_train_config(preset)
+
+
+def _to_device(targets, device):
+    return [{k: v.to(device) for k, v in t.items()} for t in targets]
+
+
+@torch.no_grad()
+def evaluate(model: EvidentialMultiTaskNet, loader: DataLoader, device: torch.device) -> dict[str, float]:
+    """Validation metrics (see module doc) in input pixels."""
+    was_training = model.training
+    model.eval()
+    seg = SegmentationIoU(3)
+    ece = ECEAccumulator(15)
+    ence = ENCEAccumulator(15)
+    dets, gts = [], []
+    n = 0
+    for images, targets in loader:
+        results = model(images.to(device))
+        for res, tgt in zip(results, targets):
+            out = to_perception_output(res)
+            lab = tgt["drivable"].numpy()
+            seg.update(out.labels, lab, ignore_index=IGNORE_INDEX)
+            ece.update(out.probs, lab, ignore_index=IGNORE_INDEX)
+            d = out.detections
+            gt = tgt["boxes"].numpy().astype(np.float64).reshape(-1, 4)
+            dets.append((d.boxes, d.scores))
+            gts.append(gt)
+            if len(d) and len(gt):
+                iou = box_iou(d.boxes, gt)
+                used = np.zeros(len(gt), dtype=bool)
+                for j in np.argsort(-d.scores, kind="stable"):
+                    g = int(np.argmax(np.where(used, -1.0, iou[j])))
+                    if iou[j, g] >= 0.5 and not used[g]:
+                        used[g] = True
+                        ence.update(d.boxes[j], d.variance[j], gt[g])
+            n += 1
+    model.train(was_training)
+    iou = seg.iou()
+    return {
+        "val_miou": seg.miou((0, 1)),
+        "val_iou_direct": float(iou[0]),
+        "val_iou_alternative": float(iou[1]),
+        "val_ap50": average_precision_50(dets, gts),
+        "val_ece": ece.ece,
+        "val_ence": ence.ence,
+        "val_images": n,
+    }
+
+
+def _nan_metrics() -> dict[str, float]:
+    return {k: float("nan") for k in METRIC_COLUMNS if k.startswith("val_")} | {"val_images": 0}
+
+
+def _append_metrics(path: Path, row: Mapping[str, Any]) -> None:
+    new = not path.exists()
+    with open(path, "a", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=list(METRIC_COLUMNS))
+        if new:
+            w.writeheader()
+        w.writerow({k: row.get(k, float("nan")) for k in METRIC_COLUMNS})
+
+
+def _summary_writer(out_dir: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except Exception:  # tensorboard is optional
+        return None
+    try:
+        return SummaryWriter(str(out_dir / "tb"))
+    except Exception:
+        return None
+
+
+# --------------------------------------------------------------------------- train
+
+
+def train(
+    data_dir: str | Path,
+    preset: str | Path | PerceptionConfig,
+    out_dir: str | Path,
+    *,
+    epochs: int | None = None,
+    resume: bool = False,
+    seed: int = 0,
+    max_images: int | None = None,
+    progress: bool = True,
+    train_config: TrainConfig | Mapping[str, Any] | None = None,
+    device: str | torch.device | None = None,
+) -> dict[str, Any]:
+    """Train (or continue training) the network; see the module doc for what is written.
+
+    Args:
+        data_dir: BDD100K-layout folder with a ``train`` split (and, for validation, ``val``).
+        preset: preset name / TOML path, or a :class:`PerceptionConfig` (then the training
+            settings come from ``train_config`` or the defaults).
+        out_dir: run folder (created). Refused if it holds a checkpoint and ``resume`` is False.
+        epochs: total number of epochs (default: the preset's); with ``resume`` training goes on
+            from the checkpoint's epoch up to this number.
+        resume: continue from ``out_dir/checkpoint.pt``; its config, training settings and seed
+            are used (``preset`` and ``seed`` are ignored; ``train_config`` still overrides).
+        seed: seed of initialisation, shuffle, augmentation and sampling.
+        max_images: use only the first N images of each split.
+        progress: tqdm bar.
+        train_config: overrides the preset's ``[train]`` table (a :class:`TrainConfig` or dict).
+        device: default CUDA when available, else CPU.
+    Returns:
+        ``{"epoch", "iteration", "checkpoint", "metrics", "history"}`` (history: losses per step
+        of this call).
+    Raises:
+        InputError: bad data folder, preset, checkpoint, or a run folder that already holds one.
+    """
+    out = Path(out_dir)
+    ckpt_path = out / CHECKPOINT_NAME
+    metrics_path = out / METRICS_NAME
+    device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
+
+    state = None
+    if resume:
+        state = _load_checkpoint_dict(ckpt_path, map_location="cpu")
+        cfg = config_from_dict(state["config"])
+        tc = train_config_from(state.get("train")) if train_config is None else train_config_from(train_config)
+        seed = int(state.get("seed", seed))
+    else:
+        if ckpt_path.exists():
+            raise InputError(ckpt_path, "the run folder already holds a checkpoint; pass --resume "
+                                        "to continue it or choose another --out")
+        cfg, tc_preset = _resolve_preset(preset)
+        tc = train_config_from(train_config) if train_config is not None else (tc_preset or TrainConfig())
+    total_epochs = int(epochs) if epochs is not None else tc.epochs
+    if total_epochs < 1:
+        raise InputError(None, f"epochs must be >= 1, got {total_epochs}")
+    if max_images is not None and max_images < 1:
+        raise InputError(None, f"max-images must be >= 1, got {max_images}")
+
+    size = (cfg.input.height, cfg.input.width)
+    train_set = BddPerceptionDataset(data_dir, "train", size, augment=True, seed=seed, max_images=max_images)
+    if len(train_set) == 0:
+        raise InputError(train_set.set.image_dir, "the train split has no usable images (with drivable masks)")
+    val_set = None
+    if (Path(data_dir) / "images" / "100k" / "val").is_dir():
+        val_set = BddPerceptionDataset(data_dir, "val", size, augment=False, max_images=max_images)
+        if len(val_set) == 0:
+            val_set = None
+    out.mkdir(parents=True, exist_ok=True)
+
+    torch.manual_seed(seed)
+    model = EvidentialMultiTaskNet(cfg).to(device)
+    model.semantic_loss = None  # L_sem is computed here (λ_s changes per iteration)
+    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    start_epoch, iteration = 0, 0
+    if state is not None:
+        try:
+            model.load_state_dict(state["model"])
+            opt.load_state_dict(state["optimizer"])
+        except (RuntimeError, ValueError, KeyError) as e:
+            raise InputError(ckpt_path, f"checkpoint does not match its architecture: {e}") from None
+        start_epoch, iteration = int(state["epoch"]), int(state["iteration"])
+    elif metrics_path.exists():
+        metrics_path.unlink()
+
+    use_amp = device.type == "cuda"
+    amp_dtype = torch.bfloat16 if use_amp and torch.cuda.is_bf16_supported() else torch.float16
+    scaler = torch.amp.GradScaler("cuda", enabled=use_amp and amp_dtype == torch.float16)
+    writer = _summary_writer(out)
+    iters_per_epoch = math.ceil(len(train_set) / tc.batch_size)
+    history: list[dict[str, float]] = []
+    last_metrics: dict[str, Any] = {}
+
+    from tqdm import tqdm
+
+    try:
+        for epoch in range(start_epoch, total_epochs):
+            t0 = time.time()
+            torch.manual_seed(_seed_for(seed, epoch))
+            train_set.set_epoch(epoch)
+            gen = torch.Generator().manual_seed(_seed_for(seed, epoch))
+            loader = DataLoader(train_set, batch_size=tc.batch_size, shuffle=True, generator=gen,
+                                collate_fn=collate, num_workers=tc.num_workers, drop_last=False)
+            model.train()
+            sums = {k: 0.0 for k in LOSS_KEYS}
+            steps = 0
+            bar = tqdm(loader, desc=f"epoch {epoch + 1}/{total_epochs}", disable=not progress,
+                       leave=False, dynamic_ncols=True)
+            for images, targets in bar:
+                images = images.to(device, non_blocking=True)
+                targets = _to_device(targets, device)
+                lam = kl_annealing(iteration, iters_per_epoch)
+                with torch.autocast(device.type, dtype=amp_dtype, enabled=use_amp):
+                    losses = training_step_losses(model, images, targets, lam, tc.det_weight)
+                loss = losses["loss"]
+                if not torch.isfinite(loss):
+                    raise FloatingPointError(f"non-finite loss at iteration {iteration}: "
+                                             + ", ".join(f"{k}={float(v):.4g}" for k, v in losses.items()))
+                opt.zero_grad(set_to_none=True)
+                scaler.scale(loss).backward()
+                if tc.grad_clip > 0:
+                    scaler.unscale_(opt)
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+                scaler.step(opt)
+                scaler.update()
+                iteration += 1
+                steps += 1
+                vals = {k: float(v.detach()) for k, v in losses.items()}
+                history.append(vals)
+                for k in LOSS_KEYS:
+                    sums[k] += vals[k]
+                if writer is not None:
+                    for k, v in vals.items():
+                        writer.add_scalar(f"train/{k}", v, iteration)
+                    writer.add_scalar("train/lambda_kl", lam, iteration)
+                bar.set_postfix({k.replace("loss_", ""): f"{vals[k]:.3f}" for k in LOSS_KEYS})
+            bar.close()
+
+            if val_set is not None:
+                vloader = DataLoader(val_set, batch_size=tc.val_batch_size, shuffle=False,
+                                     collate_fn=collate, num_workers=tc.num_workers)
+                metrics = evaluate(model, vloader, device)
+            else:
+                metrics = _nan_metrics()
+            row = {"epoch": epoch + 1, "iteration": iteration,
+                   **{f"train_{k}": sums[k] / max(steps, 1) for k in LOSS_KEYS},
+                   **metrics, "seconds": round(time.time() - t0, 3)}
+            state = {
+                "format": CHECKPOINT_FORMAT,
+                "model": model.state_dict(),
+                "optimizer": opt.state_dict(),
+                "epoch": epoch + 1,
+                "iteration": iteration,
+                "config": config_to_dict(cfg),
+                "train": dataclasses.asdict(tc),
+                "semantic_classes": list(SEMANTIC_CLASSES),
+                "detection_classes": list(DETECTION_CLASSES),
+                "seed": int(seed),
+            }
+            _atomic_save(state, ckpt_path)
+            _append_metrics(metrics_path, row)
+            if writer is not None:
+                for k, v in row.items():
+                    if k.startswith("val_") and isinstance(v, float) and math.isfinite(v):
+                        writer.add_scalar(f"val/{k[4:]}", v, epoch + 1)
+                writer.flush()
+            last_metrics = row
+            if progress:
+                tqdm.write(f"epoch {epoch + 1}/{total_epochs}: loss {row['train_loss']:.4f}  "
+                           f"mIoU {row['val_miou']:.3f}  AP50 {row['val_ap50']:.3f}  "
+                           f"ECE {row['val_ece']:.3f}  ENCE {row['val_ence']:.3f}")
+    finally:
+        if writer is not None:
+            writer.close()
+    return {"epoch": int(last_metrics.get("epoch", start_epoch)),
+            "iteration": iteration, "checkpoint": ckpt_path, "metrics": last_metrics,
+            "history": history}
+
+
+def _load_checkpoint_dict(path: str | Path, map_location: Any = "cpu") -> dict:
+    """Read and check a sparseloc checkpoint; InputError naming the file otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "checkpoint not found")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # unpickling / zip / OS errors
+        raise InputError(path, f"not a readable torch checkpoint ({type(e).__name__})") from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise InputError(path, "not a sparseloc perception checkpoint")
+    for key in ("model", "config", "epoch", "iteration"):
+        if key not in state:
+            raise InputError(path, f"sparseloc checkpoint without {key!r}")
+    return state
