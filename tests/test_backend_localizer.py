@@ -141,6 +141,9 @@ def test_localize_cli_bad_inputs(drive, tmp_path):
     assert r.exit_code == 2 and "error:" in r.output and "Traceback" not in r.output
     r = CliRunner().invoke(main, ["localize", "--sequence", str(seq.root), "--out", str(tmp_path / "o")])
     assert r.exit_code == 2 and "--oracle or --checkpoint" in r.output
+    r = CliRunner().invoke(main, ["localize", "--sequence", str(seq.root), "--checkpoint",
+                                  str(tmp_path / "missing.pt"), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "missing.pt" in r.output and "Traceback" not in r.output
     empty = tmp_path / "empty.osm"
     empty.write_text("")
     r = CliRunner().invoke(main, ["localize", "--sequence", str(seq.root), "--map", str(empty), "--oracle",

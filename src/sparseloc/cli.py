@@ -67,7 +67,8 @@ def map_info(map_path: str, as_json: bool, origin) -> None:
 @click.option("--map", "map_path", default=None, metavar="MAP.osm",
               help="Lanelet2 map (default: the sequence's own map.osm).")
 @click.option("--oracle", is_flag=True, help="Perception from the simulator's ground truth (degraded like a network).")
-@click.option("--checkpoint", default=None, metavar="CKPT", help="Perception from a trained network checkpoint.")
+@click.option("--checkpoint", default=None, metavar="CKPT",
+              help="Perception from a trained network checkpoint (sparseloc train).")
 @click.option("--costmap", type=click.Choice(["d", "d+"], case_sensitive=False), default="d+", show_default=True,
               help="Lane-border cost map: d+ (from the uncertainty) or d (arg-max borders, Pauls et al.).")
 @click.option("--window", default=10, show_default=True, help="Poses in the sliding window.")
@@ -89,12 +90,10 @@ def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lig
     from .backend.localizer import LocalizerConfig
     from .datasets import read_lyft_sequence
     from .maps import MapIndex, read_lanelet2
-    from .run import OraclePerception, localize_sequence, write_results
+    from .run import NetworkPerception, OraclePerception, localize_sequence, write_results
 
     if oracle == (checkpoint is not None):
         raise click.UsageError("choose exactly one perception: --oracle or --checkpoint CKPT")
-    if checkpoint is not None:
-        raise InputError(checkpoint, "network checkpoints arrive with the perception stage; use --oracle for now")
     seq = read_lyft_sequence(sequence)
     mp = map_path or seq.map_path
     if mp is None:
@@ -102,13 +101,14 @@ def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lig
     hd = read_lanelet2(mp, seq.map_origin if map_path is None else None)
     index = MapIndex(hd)
     cfg = LocalizerConfig(window=window, costmap=costmap.lower(), use_lights=not no_lights)
-    perception = OraclePerception(seq, index, seed=seed)
+    perception = (OraclePerception(seq, index, seed=seed) if oracle
+                  else NetworkPerception(checkpoint))
     res = localize_sequence(seq, hd, perception, cfg, seed=seed, index=index)
     if res.odometry_emulated:
         click.echo("the sequence has no odometry: emulated it from the ground-truth poses "
                    "(velocity motion model, default noise)", err=True)
     m = write_results(Path(out), seq, res, {"costmap": costmap.lower(), "window": window,
-                                            "perception": "oracle"})
+                                            "perception": "oracle" if oracle else str(checkpoint)})
     if "mae" in m:
         mae = m["mae"]
         click.echo(f"{m['frames']} frames  MAE lon {mae['lon']:.3f} m  lat {mae['lat']:.3f} m  "

@@ -62,6 +62,21 @@ class OraclePerception:
         return oracle_perception(lab, boxes, occ, seed=int(self.seed * 1_000_003 + k), markings=marks)
 
 
+class NetworkPerception:
+    """Perception from a trained network checkpoint, frame by frame."""
+
+    def __init__(self, checkpoint: str | Path, device: str = "cpu"):
+        from .perception.inference import Perception
+
+        self.net = Perception.from_checkpoint(checkpoint, device=device)
+
+    def __call__(self, k: int, image_path: Path) -> PerceptionOutput:
+        img = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise InputError(image_path, "missing or unreadable image")
+        return self.net.predict([cv2.cvtColor(img, cv2.COLOR_BGR2RGB)])[0]
+
+
 @dataclass(frozen=True)
 class LocalizationResult:
     timestamps: np.ndarray
