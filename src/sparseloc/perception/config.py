@@ -178,11 +178,11 @@ def _build(source: str | Path | None, data: Mapping[str, Any], name: str, base_d
         raise InputError(source, str(e)) from e
 
 
-def load_config(preset: str | Path) -> PerceptionConfig:
-    """Load a preset: a name (``"cpu"``, ``"paper"`` → ``configs/<name>.toml``) or a TOML path.
+def read_preset(preset: str | Path) -> tuple[Path, dict]:
+    """(path, parsed TOML) of a preset: a name (``configs/<name>.toml``) or a TOML path.
 
     Raises:
-        InputError: the file is missing, not TOML, or has unknown/invalid values.
+        InputError: the file is missing or not TOML.
     """
     path = Path(preset)
     if path.suffix != ".toml" and not path.exists():
@@ -191,9 +191,18 @@ def load_config(preset: str | Path) -> PerceptionConfig:
         raise InputError(path, "perception preset not found")
     try:
         with open(path, "rb") as f:
-            data = tomllib.load(f)
+            return path, tomllib.load(f)
     except tomllib.TOMLDecodeError as e:
         raise InputError(path, f"not valid TOML: {e}") from e
+
+
+def load_config(preset: str | Path) -> PerceptionConfig:
+    """Load a preset: a name (``"cpu"``, ``"paper"`` → ``configs/<name>.toml``) or a TOML path.
+
+    Raises:
+        InputError: the file is missing, not TOML, or has unknown/invalid values.
+    """
+    path, data = read_preset(preset)
     section = data.get("perception", {})
     if not isinstance(section, dict):
         raise InputError(path, "[perception] must be a table")

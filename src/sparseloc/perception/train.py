@@ -39,7 +39,6 @@ import dataclasses
 import math
 import os
 import time
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -51,7 +50,7 @@ from torch.utils.data import DataLoader
 
 from ..errors import InputError
 from .calibration import ECEAccumulator, ENCEAccumulator, SegmentationIoU, average_precision_50, box_iou
-from .config import CONFIG_DIR, PerceptionConfig, load_config
+from .config import PerceptionConfig, load_config, read_preset
 from .data import DETECTION_CLASSES, IGNORE_INDEX, SEMANTIC_CLASSES, BddPerceptionDataset, collate
 from .losses import evidential_classification_loss, kl_annealing
 from .model import EvidentialMultiTaskNet, to_perception_output
@@ -84,16 +83,7 @@ class TrainConfig:
 
 def load_train_config(preset: str | Path) -> TrainConfig:
     """The ``[train]`` table of a preset (name or TOML path); defaults when it has none."""
-    path = Path(preset)
-    if path.suffix != ".toml" and not path.exists():
-        path = CONFIG_DIR / f"{preset}.toml"
-    if not path.is_file():
-        raise InputError(path, "perception preset not found")
-    try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-    except tomllib.TOMLDecodeError as e:
-        raise InputError(path, f"not valid TOML: {e}") from e
+    path, data = read_preset(preset)
     return train_config_from(data.get("train", {}), path)
 
 
