@@ -239,9 +239,7 @@ def simulate_perception_dataset(out: str | Path, *, images: int = 2000, seed: in
 
 
 def _bdd_attributes(look) -> dict:
-    """BDD100K frame attributes for an appearance (time of day from the sun's elevation)."""
-    elev = float(getattr(look, "sun_elevation", 45.0))
-    elev = np.degrees(elev) if abs(elev) <= np.pi / 2 + 1e-9 and elev < 2 else elev
-    timeofday = "daytime" if elev > 12 else "dawn/dusk"
-    weather = "overcast" if getattr(look, "overcast", False) else "clear"
-    return {"weather": weather, "timeofday": timeofday, "scene": "city street"}
+    """BDD100K frame attributes of a rendered look (``Appearance.name``: day, dusk, overcast)."""
+    return {"weather": "overcast" if look.name == "overcast" else "clear",
+            "timeofday": "dawn/dusk" if look.name == "dusk" else "daytime",
+            "scene": "city street"}
