@@ -57,6 +57,13 @@ def build_fixture_map() -> HdMap:
                  rules={30: rule})
 
 
+def tiny_network(height: int, width: int, **extra) -> dict:
+    """Preset overrides that make the cpu network small enough for tests."""
+    return {"input.height": height, "input.width": width, "fpn.channels": 16, "semantic.channels": 8,
+            "roi.representation_size": 32, "rpn.batch_size_per_image": 32,
+            "roi.batch_size_per_image": 32, "rpn.post_nms_top_n_test": 50, **extra}
+
+
 @pytest.fixture
 def fixture_map() -> HdMap:
     return build_fixture_map()

@@ -17,17 +17,10 @@ from sparseloc.perception.heads import nig_pixel_variances
 from sparseloc.perception.losses import nig_nll
 from sparseloc.perception.model import EvidentialMultiTaskNet, to_perception_output
 
+from conftest import tiny_network
+
 H, W = 96, 128
-TINY = {
-    "input.height": H,
-    "input.width": W,
-    "fpn.channels": 16,
-    "semantic.channels": 8,
-    "roi.representation_size": 32,
-    "rpn.batch_size_per_image": 32,
-    "roi.batch_size_per_image": 32,
-    "rpn.post_nms_top_n_test": 50,
-}
+TINY = tiny_network(H, W)
 LOSS_KEYS = {"loss_objectness", "loss_rpn_box_reg", "loss_classifier", "loss_box_nig"}
 
 

@@ -23,19 +23,10 @@ from sparseloc.perception.model import EvidentialMultiTaskNet
 from sparseloc.perception.train import METRIC_COLUMNS, train, training_step_losses
 from sparseloc.sim.bdd_writer import Bdd100kWriter
 
+from conftest import tiny_network
+
 W, H = 128, 72
-TINY = {
-    "input.height": H,
-    "input.width": W,
-    "fpn.channels": 16,
-    "semantic.channels": 8,
-    "roi.representation_size": 32,
-    "rpn.batch_size_per_image": 32,
-    "roi.batch_size_per_image": 32,
-    "rpn.pre_nms_top_n_train": 200,
-    "rpn.post_nms_top_n_train": 100,
-    "rpn.post_nms_top_n_test": 50,
-}
+TINY = tiny_network(H, W, **{"rpn.pre_nms_top_n_train": 200, "rpn.post_nms_top_n_train": 100})
 TC = {"batch_size": 2, "val_batch_size": 2, "lr": 1e-3}
 
 
