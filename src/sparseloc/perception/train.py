@@ -79,6 +79,8 @@ class TrainConfig:
     grad_clip: float = 10.0   # max gradient norm; 0 = off
     num_workers: int = 0
     val_batch_size: int = 4
+    warmup_iters: int = 200   # linear learning-rate warm-up from lr/100 (optimizer steps)
+    schedule: str = "cosine"  # "cosine" (decay to 0 at the last epoch) or "constant"
 
 
 def load_train_config(preset: str | Path) -> TrainConfig:
@@ -99,9 +101,26 @@ def train_config_from(values: Mapping[str, Any] | TrainConfig | None, source=Non
     if unknown:
         raise InputError(source, f"unknown key(s) {sorted(unknown)} in [train] (known: {sorted(known)})")
     tc = TrainConfig(**values)
-    if tc.epochs < 1 or tc.batch_size < 1 or tc.lr <= 0 or tc.weight_decay < 0 or tc.val_batch_size < 1:
+    if (tc.epochs < 1 or tc.batch_size < 1 or tc.lr <= 0 or tc.weight_decay < 0 or tc.val_batch_size < 1
+            or tc.warmup_iters < 0 or tc.schedule not in ("cosine", "constant")):
         raise InputError(source, f"bad [train] values: {tc}")
     return tc
+
+
+def learning_rate(tc: TrainConfig, iteration: int, total_iterations: int) -> float:
+    """Learning rate of optimizer step ``iteration`` (0-based) of ``total_iterations``.
+
+    Linear warm-up from ``lr/100`` over ``warmup_iters`` steps, then constant or a half cosine
+    down to 0 at ``total_iterations``. A pure function of the step, so ``--resume`` continues the
+    same curve.
+    """
+    if tc.warmup_iters > 0 and iteration < tc.warmup_iters:
+        return tc.lr * (0.01 + 0.99 * iteration / tc.warmup_iters)
+    if tc.schedule == "constant":
+        return tc.lr
+    span = max(total_iterations - tc.warmup_iters, 1)
+    t = min(max(iteration - tc.warmup_iters, 0) / span, 1.0)
+    return tc.lr * 0.5 * (1.0 + math.cos(math.pi * t))
 
 
 # --------------------------------------------------------------------------- config <-> dict
@@ -307,6 +326,9 @@ def train(
 
     torch.manual_seed(seed)
     model = EvidentialMultiTaskNet(cfg).to(device)
+    # NHWC is ~10 % faster for the CPU (oneDNN) convolutions; results are the same up to rounding
+    memory_format = torch.channels_last if device.type == "cpu" else torch.contiguous_format
+    model = model.to(memory_format=memory_format)
     model.semantic_loss = None  # L_sem is computed here (λ_s changes per iteration)
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     start_epoch, iteration = 0, 0
@@ -325,6 +347,7 @@ def train(
     scaler = torch.amp.GradScaler("cuda", enabled=use_amp and amp_dtype == torch.float16)
     writer = _summary_writer(out)
     iters_per_epoch = math.ceil(len(train_set) / tc.batch_size)
+    total_iters = iters_per_epoch * total_epochs
     history: list[dict[str, float]] = []
     last_metrics: dict[str, Any] = {}
 
@@ -344,9 +367,11 @@ def train(
             bar = tqdm(loader, desc=f"epoch {epoch + 1}/{total_epochs}", disable=not progress,
                        leave=False, dynamic_ncols=True)
             for images, targets in bar:
-                images = images.to(device, non_blocking=True)
+                images = images.to(device, non_blocking=True).contiguous(memory_format=memory_format)
                 targets = _to_device(targets, device)
                 lam = kl_annealing(iteration, iters_per_epoch)
+                for group in opt.param_groups:
+                    group["lr"] = learning_rate(tc, iteration, total_iters)
                 with torch.autocast(device.type, dtype=amp_dtype, enabled=use_amp):
                     losses = training_step_losses(model, images, targets, lam, tc.det_weight)
                 loss = losses["loss"]
