@@ -30,6 +30,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_costmap.py
 	$(PY) benchmarks/bench_render.py
 	$(PY) benchmarks/bench_backend.py
+	$(PY) benchmarks/bench_perception.py
 
 clean-venv:
 	rm -rf $(VENV)
