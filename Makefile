@@ -1,11 +1,11 @@
-# Newcomer commands: `make demo` (arrives with the end-to-end issue) and `make test`.
+# Newcomer commands: `make demo` (the quick reproduction) and `make test`.
 # Both create .venv in the repository root when it is missing and install everything into it.
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: test install clean-venv bench demo
+.PHONY: test install clean-venv bench demo reproduce
 
 $(STAMP): pyproject.toml Makefile
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -16,11 +16,13 @@ $(STAMP): pyproject.toml Makefile
 
 install: $(STAMP)
 
-# Until the end-to-end reproduction lands: simulate a short drive and localize in it (oracle perception).
+# The quick reproduction of the paper's experiments on the built-in default (report in out/demo).
 demo: $(STAMP)
-	$(VENV)/bin/sparseloc simulate drive --out out/demo/drive --length-km 0.5 --seed 0 --overwrite
-	$(VENV)/bin/sparseloc localize --sequence out/demo/drive --oracle --out out/demo/localize
-	@echo "results: out/demo/localize (trajectory.tum, metrics.json, errors.png)"
+	$(VENV)/bin/sparseloc demo --out out/demo
+
+# The full reproduction (about 20 min on two cores).
+reproduce: $(STAMP)
+	$(VENV)/bin/sparseloc reproduce --out out/reproduce
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -139,7 +139,8 @@ def test_localize_cli_bad_inputs(drive, tmp_path):
     seq, _, _ = drive
     r = CliRunner().invoke(main, ["localize", "--sequence", str(tmp_path / "nope"), "--oracle", "--out", str(tmp_path / "o")])
     assert r.exit_code == 2 and "error:" in r.output and "Traceback" not in r.output
-    r = CliRunner().invoke(main, ["localize", "--sequence", str(seq.root), "--out", str(tmp_path / "o")])
+    r = CliRunner().invoke(main, ["localize", "--sequence", str(seq.root), "--oracle", "--checkpoint", "x.pt",
+                                  "--out", str(tmp_path / "o")])
     assert r.exit_code == 2 and "--oracle or --checkpoint" in r.output
     r = CliRunner().invoke(main, ["localize", "--sequence", str(seq.root), "--checkpoint",
                                   str(tmp_path / "missing.pt"), "--out", str(tmp_path / "o")])

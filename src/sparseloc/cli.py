@@ -68,7 +68,7 @@ def map_info(map_path: str, as_json: bool, origin) -> None:
               help="Lanelet2 map (default: the sequence's own map.osm).")
 @click.option("--oracle", is_flag=True, help="Perception from the simulator's ground truth (degraded like a network).")
 @click.option("--checkpoint", default=None, metavar="CKPT",
-              help="Perception from a trained network checkpoint (sparseloc train).")
+              help="Perception from this network checkpoint (default: the network shipped with sparseloc).")
 @click.option("--costmap", type=click.Choice(["d", "d+"], case_sensitive=False), default="d+", show_default=True,
               help="Lane-border cost map: d+ (from the uncertainty) or d (arg-max borders, Pauls et al.).")
 @click.option("--window", default=10, show_default=True, help="Poses in the sliding window.")
@@ -92,8 +92,15 @@ def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lig
     from .maps import MapIndex, read_lanelet2
     from .run import NetworkPerception, OraclePerception, localize_sequence, write_results
 
-    if oracle == (checkpoint is not None):
-        raise click.UsageError("choose exactly one perception: --oracle or --checkpoint CKPT")
+    from .perception import DEFAULT_CHECKPOINT
+
+    if oracle and checkpoint is not None:
+        raise click.UsageError("choose one perception: --oracle or --checkpoint CKPT")
+    if not oracle and checkpoint is None:
+        if not DEFAULT_CHECKPOINT.is_file():
+            raise InputError(DEFAULT_CHECKPOINT, "no network ships with this installation: "
+                                                 "pass --checkpoint CKPT or --oracle")
+        checkpoint = str(DEFAULT_CHECKPOINT)
     seq = read_lyft_sequence(sequence)
     mp = map_path or seq.map_path
     if mp is None:
@@ -102,7 +109,7 @@ def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lig
     index = MapIndex(hd)
     cfg = LocalizerConfig(window=window, costmap=costmap.lower(), use_lights=not no_lights)
     perception = (OraclePerception(seq, index, seed=seed) if oracle
-                  else NetworkPerception(checkpoint))
+                  else NetworkPerception(checkpoint, camera_hw=(seq.camera.height, seq.camera.width)))
     res = localize_sequence(seq, hd, perception, cfg, seed=seed, index=index)
     if res.odometry_emulated:
         click.echo("the sequence has no odometry: emulated it from the ground-truth poses "
@@ -144,11 +151,16 @@ def train_cmd(data_dir, preset, out, epochs, resume, seed, max_images) -> None:
       RUN/metrics.csv     per epoch: mean training losses; val drivable mIoU, traffic-light
                           AP50, ECE, ENCE
       RUN/tb/             TensorBoard events (when tensorboard is installed)
+    \b
+    Several GPUs or nodes (PyTorch DDP; the [train] batch_size is per process):
+      torchrun --nproc_per_node=N -m sparseloc train --data DIR --out RUN ...
     """
     from .perception.train import train
 
     res = train(data_dir, preset, out, epochs=epochs, resume=resume, seed=seed,
                 max_images=max_images, progress=True)
+    if res["rank"] != 0:
+        return
     m = res["metrics"]
     if m:
         click.echo(f"epoch {m['epoch']}: loss {m['train_loss']:.4f}  mIoU {m['val_miou']:.3f}  "
@@ -156,6 +168,65 @@ def train_cmd(data_dir, preset, out, epochs, resume, seed, max_images) -> None:
     else:
         click.echo(f"nothing to do: the checkpoint has {res['epoch']} epoch(s)")
     click.echo(f"checkpoint in {res['checkpoint']}")
+
+
+@main.command("calibration")
+@click.option("--data", "data_dir", required=True, type=click.Path(file_okay=False), metavar="DIR",
+              help="BDD100K-layout folder (real, or from `sparseloc simulate perception`).")
+@click.option("--split", default="val", show_default=True, help="Split to evaluate.")
+@click.option("--checkpoint", default=None, metavar="CKPT",
+              help="Network checkpoint (sparseloc train). Default: the one shipped with sparseloc.")
+@click.option("--bins", default=15, show_default=True, type=click.IntRange(min=1),
+              help="Equal-width bins of the ECE (probability) and of the ENCE (predicted sigma).")
+@click.option("--max-images", type=click.IntRange(min=1), default=None, help="Use only the first N images.")
+@click.option("--json", "as_json", is_flag=True, help="Print the metrics as one JSON object.")
+@click.option("--plot", "plot_path", default=None, type=click.Path(dir_okay=False), metavar="PNG",
+              help="Write the calibration plot (accuracy vs probability, RMSE vs RMV).")
+def calibration_cmd(data_dir, split, checkpoint, bins, max_images, as_json, plot_path) -> None:
+    """Calibration and accuracy of a perception network on a BDD100K-layout split.
+
+    \b
+    ECE    semantic: |accuracy - confidence| over probability bins, weighted by pixels
+    ENCE   boxes: mean |RMV - RMSE| / RMV over bins of the predicted sigma of the box
+           coordinates of detections matched to a ground-truth light (IoU >= 0.5)
+    mIoU   drivable area, mean of direct and alternative
+    AP50   traffic lights (PASCAL VOC, IoU >= 0.5)
+    Images, masks and boxes are taken at the network's input size (as in training).
+    With --json the keys are: ece, ence, miou, ap50 (fractions), iou_direct,
+    iou_alternative, iou_background, images, pixels, detections, gt_boxes, matched_boxes,
+    bins, reliability and box_calibration (the per-bin values of the plot), checkpoint,
+    epoch, data, split; null where a metric is undefined.
+    """
+    from .perception import DEFAULT_CHECKPOINT
+
+    if checkpoint is None:
+        if not DEFAULT_CHECKPOINT.is_file():
+            raise InputError(DEFAULT_CHECKPOINT, "no checkpoint ships with this installation: "
+                                                 "pass --checkpoint CKPT (a checkpoint.pt of sparseloc train)")
+        checkpoint = DEFAULT_CHECKPOINT
+
+    from .perception.validation import calibrate
+
+    res, summary = calibrate(checkpoint, data_dir, split, bins=bins, max_images=max_images, plot=plot_path)
+    if as_json:
+        click.echo(json.dumps(summary, indent=2))
+        return
+
+    def pct(x):
+        return "n/a" if x is None else f"{100 * x:6.2f} %"
+
+    click.echo(f"{checkpoint} (epoch {summary['epoch']}) on {data_dir} [{split}]: {res.images} images")
+    rows = [
+        ("ECE (semantic)", pct(summary["ece"]), f"{bins} probability bins, {res.pixels} pixels"),
+        ("ENCE (boxes)", pct(summary["ence"]), f"{bins} sigma bins, {res.matched_boxes} matched boxes"),
+        ("mIoU drivable", pct(summary["miou"]),
+         f"direct {pct(summary['iou_direct']).strip()}, alternative {pct(summary['iou_alternative']).strip()}"),
+        ("AP50 lights", pct(summary["ap50"]), f"{res.detections} detections, {res.gt_boxes} ground-truth boxes"),
+    ]
+    for name, value, note in rows:
+        click.echo(f"  {name:<15} {value:>9}   {note}")
+    if plot_path:
+        click.echo(f"plot in {plot_path}")
 
 
 @main.group()
@@ -229,6 +300,89 @@ def simulate_preview_cmd(dataset, out, frames) -> None:
         raise InputError(dataset, "folder not found")
     what = preview_dataset(dataset, out, n=frames)
     click.echo(f"{out}: {what}")
+
+
+
+def _reproduce(out, quick, seed, checkpoint) -> None:
+    from pathlib import Path
+
+    from .evaluation.reproduce import (ReproduceConfig, calibration_markdown, reproduce, table1_markdown,
+                                       table2_markdown)
+
+    cfg = (ReproduceConfig.quick_run(seed=seed, checkpoint=checkpoint) if quick
+           else ReproduceConfig(seed=seed, checkpoint=checkpoint))
+    rep = reproduce(Path(out), cfg, log=lambda s: click.echo(s, err=True))
+    click.echo("\nTable I — single-image localization (paper in parentheses)\n")
+    click.echo(table1_markdown(rep["table1"]))
+    click.echo("\nTable II — pose graph over the drive\n")
+    click.echo(table2_markdown(rep["table2"]))
+    click.echo("\nCalibration (held-out perception set)\n")
+    click.echo(calibration_markdown(rep["calibration"]))
+    click.echo(f"\nreport: {Path(out) / 'report.md'}")
+
+
+@main.command("reproduce")
+@click.option("--out", required=True, type=click.Path(file_okay=False), metavar="DIR",
+              help="Folder for the data, runs, figures and report (reused by a rerun).")
+@click.option("--quick", is_flag=True, help="0.5 km drive, 100 held-out images, 50 trials per row (about 5 min).")
+@click.option("--seed", default=23, show_default=True,
+              help="Seed of the drive and trials (the held-out perception set uses seed + 1000).")
+@click.option("--checkpoint", default=None, metavar="CKPT", help="Network checkpoint (default: the shipped one).")
+def reproduce_cmd(out, quick, seed, checkpoint) -> None:
+    """Reproduce the paper's experiments: Table I, Table II, calibration, figures.
+
+    \b
+    Simulates (or reuses) the drive and a held-out perception set, runs the network, the D+ and
+    D pose graphs, odometry alone and the oracle, the single-image trials, and writes
+      DIR/report.md    tables beside the paper's, figures embedded
+      DIR/report.json  table1, table2, calibration, figures, timings
+      DIR/runs/<row>/  trajectory.tum, groundtruth.tum, metrics.json per Table II row
+      DIR/table1_trials.csv  every single-image trial (ground truth, start, result)
+    A rerun reuses every stage whose inputs did not change (DIR/cache.json).
+    The full run takes about 20 min on two CPU cores; --quick about 5.
+    """
+    _reproduce(out, quick, seed, checkpoint)
+
+
+@main.command("demo")
+@click.option("--out", default="out/demo", show_default=True, type=click.Path(file_okay=False), metavar="DIR",
+              help="Folder for the report.")
+@click.option("--seed", default=23, show_default=True, help="Seed of the drive and trials.")
+def demo_cmd(out, seed) -> None:
+    """The quick reproduction on the built-in default (what `make demo` runs)."""
+    _reproduce(out, True, seed, None)
+
+
+@main.command("softmax-twin")
+@click.option("--checkpoint", required=True, metavar="CKPT", help="Evidential checkpoint (sparseloc train).")
+@click.option("--data", "data_dir", required=True, type=click.Path(file_okay=False), metavar="DIR",
+              help="The BDD100K-layout folder it was trained on.")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), metavar="FILE.pt", help="Twin checkpoint to write.")
+@click.option("--iterations", default=400, show_default=True, type=click.IntRange(min=1), help="Optimizer steps.")
+@click.option("--seed", default=0, show_default=True, help="Seed of the head's initialisation and the shuffle.")
+def softmax_twin_cmd(checkpoint, data_dir, out, iterations, seed) -> None:
+    """Train the softmax twin of an evidential network (for the comparison figure).
+
+    The same backbone, FPN and detector, frozen; the semantic head re-initialised and trained
+    with cross-entropy. `reproduce` uses a twin saved beside the checkpoint as
+    <name>_softmax.pt.
+    """
+    from .perception.twin import train_softmax_twin
+
+    r = train_softmax_twin(checkpoint, data_dir, out, iterations=iterations, seed=seed)
+    click.echo(f"softmax twin in {r['checkpoint']} ({r['iterations']} steps, final cross-entropy {r['loss']:.4f})")
+
+
+@main.command("export-checkpoint")
+@click.argument("src", metavar="CKPT")
+@click.argument("dst", metavar="OUT.pt")
+@click.option("--fp32", is_flag=True, help="Keep float32 weights (default: float16, half the size).")
+def export_checkpoint_cmd(src, dst, fp32) -> None:
+    """Strip a training checkpoint to what inference needs (weights, config), float16 by default."""
+    from .perception.twin import export_checkpoint
+
+    r = export_checkpoint(src, dst, half=not fp32)
+    click.echo(f"{r['checkpoint']}: {r['bytes'] / 2**20:.1f} MiB")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -12,7 +12,7 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Mapping
 
 import cv2
 import gtsam
@@ -65,16 +65,14 @@ class OraclePerception:
 class NetworkPerception:
     """Perception from a trained network checkpoint, frame by frame."""
 
-    def __init__(self, checkpoint: str | Path, device: str = "cpu"):
+    def __init__(self, checkpoint: str | Path, device: str = "cpu", camera_hw: tuple[int, int] | None = None):
         from .perception.inference import Perception
 
         self.net = Perception.from_checkpoint(checkpoint, device=device)
+        self.camera_hw = camera_hw   # (H, W) of the calibration: frames of another size are refused
 
     def __call__(self, k: int, image_path: Path) -> PerceptionOutput:
-        img = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
-        if img is None:
-            raise InputError(image_path, "missing or unreadable image")
-        return self.net.predict([cv2.cvtColor(img, cv2.COLOR_BGR2RGB)])[0]
+        return self.net.predict([image_path], expected_hw=self.camera_hw)[0]
 
 
 @dataclass(frozen=True)
@@ -127,34 +125,60 @@ def localize_sequence(seq: Sequence, hd, perception: Callable[[int, Path], Perce
             recovery).
         index: a MapIndex of ``hd`` already built (else one is built).
     """
+    return localize_sequence_multi(seq, hd, perception, {"estimate": config}, seed=seed,
+                                   init_noise=init_noise, progress=progress, blackout=blackout,
+                                   index=index)["estimate"]
+
+
+def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path], PerceptionOutput] | None,
+                            configs: Mapping[str, LocalizerConfig], *, seed: int = 0,
+                            init_noise: np.ndarray | None = None, progress: bool = True,
+                            blackout: tuple[float, float] | None = None,
+                            index: MapIndex | None = None,
+                            on_frame: Callable[[int, PerceptionOutput | None], None] | None = None,
+                            ) -> dict[str, LocalizationResult]:
+    """Several localizers over one pass of the perception (each frame's perception runs once).
+
+    Every localizer starts from the same noisy prior and gets the same odometry, so the results
+    differ only by their configs (e.g. the D and D+ cost maps). ``on_frame(k, perception)`` sees
+    each frame's perception (to keep some for other experiments). Arguments as
+    :func:`localize_sequence`.
+    """
     if seq.T_world_vehicle is None:
         raise InputError(seq.root, "no ground-truth poses: an initial pose is needed (not supported yet)")
+    if not configs:
+        raise ValueError("no localizer configs")
     odo, model, emulated = odometry_for(seq, seed)
     sig = step_sigmas(odo, model)
     rng = np.random.default_rng(seed)
     noise_sigma = DEFAULT_PRIOR_SIGMA / 2 if init_noise is None else np.asarray(init_noise, dtype=float)
     xi = rng.normal(size=6) * noise_sigma
     T0 = seq.T_world_vehicle[0] @ gtsam.Pose3.Expmap(xi).matrix()
-    loc = Localizer(hd, seq.camera, config, index)
-    loc.initialize(seq.timestamps[0], T0, np.maximum(noise_sigma, 1e-3) * 2)
+    index = index or MapIndex(hd)
+    locs = {}
+    for name, cfg in configs.items():
+        locs[name] = Localizer(hd, seq.camera, cfg, index)
+        locs[name].initialize(seq.timestamps[0], T0, np.maximum(noise_sigma, 1e-3) * 2)
     # odometry steps by the frame they end at
     step_of = {round(float(t), 6): i for i, t in enumerate(odo.t_to)}
     N = len(seq)
-    poses = np.zeros((N, 4, 4))
-    covs = np.zeros((N, 6, 6))
-    npts = np.zeros(N, int)
-    nl = np.zeros(N, int)
+    out = {name: (np.zeros((N, 4, 4)), np.zeros((N, 6, 6)), np.zeros(N, int), np.zeros(N, int)) for name in configs}
     t0 = seq.timestamps[0]
     for k in tqdm(range(N), desc="localizing", unit="frame", disable=not progress):
         t = float(seq.timestamps[k])
         dark = blackout is not None and blackout[0] <= t - t0 < blackout[1]
         p = perception(k, seq.images[k]) if (perception is not None and not dark) else None
+        if on_frame is not None:
+            on_frame(k, p)
         i = step_of.get(round(t, 6))
         delta = odo.deltas[i] if (k > 0 and i is not None) else None
-        est = loc.step(t, p, delta, sig[i] if i is not None else None)
-        poses[k], covs[k], npts[k], nl[k] = est.pose, est.covariance, est.border_points, est.lights
-    metrics = trajectory_metrics(seq.T_world_vehicle, poses)
-    return LocalizationResult(seq.timestamps.copy(), poses, covs, npts, nl, metrics, emulated)
+        for name, loc in locs.items():
+            est = loc.step(t, p, delta, sig[i] if i is not None else None)
+            poses, covs, npts, nl = out[name]
+            poses[k], covs[k], npts[k], nl[k] = est.pose, est.covariance, est.border_points, est.lights
+    return {name: LocalizationResult(seq.timestamps.copy(), poses, covs, npts, nl,
+                                     trajectory_metrics(seq.T_world_vehicle, poses), emulated)
+            for name, (poses, covs, npts, nl) in out.items()}
 
 
 def write_results(out: Path, seq: Sequence, res: LocalizationResult, extra: dict | None = None) -> dict:

@@ -57,6 +57,8 @@ class LocalizerConfig:
                                      # its outline would pull the hidden points onto it
     effective_points: float = 30.0   # border points are correlated: the frame counts as this many
                                      # independent ones (each residual weighs sqrt(this / M))
+    single_frame_effective_points: float = 10.0   # the same for one image alone (Table I): there
+                                     # the prior is the only other information
     light_range: float = 80.0        # m
     light_cauchy_k: float = 3.0
     matcher: MatcherConfig = field(default_factory=MatcherConfig)
@@ -305,7 +307,8 @@ def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception:
         cm = build_costmap(perception, cfg.costmap, cm_cfg)
         pts = vis.points[subsample(len(vis.points), cfg.max_points)]
         graph = gtsam.NonlinearFactorGraph()
-        graph.add(lane_border_factor(X(0), pts, camera, cm.sample, cm.cap, sig, cfg.lane_cauchy_k))
+        weight = float(min(1.0, np.sqrt(cfg.single_frame_effective_points / max(len(pts), 1))))
+        graph.add(lane_border_factor(X(0), pts, camera, cm.sample, cm.cap, sig, cfg.lane_cauchy_k, weight))
         graph.add(gtsam.PriorFactorPose3(X(0), T0, gtsam.noiseModel.Diagonal.Sigmas(prior)))
         init = gtsam.Values()
         init.insert(X(0), T)
@@ -314,7 +317,7 @@ def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception:
         params = gtsam.LevenbergMarquardtParams.CeresDefaults()
         params.setMaxIterations(max_iterations)
         T = gtsam.LevenbergMarquardtOptimizer(graph, init, params).optimize().atPose3(X(0))
-        r, _ = lane_border_error(T, pts, camera, cm.sample, cm.cap, sig, cfg.lane_cauchy_k)
+        r, _ = lane_border_error(T, pts, camera, cm.sample, cm.cap, sig, cfg.lane_cauchy_k, weight=weight)
     return T.matrix(), float(np.sum(r**2)), len(pts)
 
 

@@ -46,13 +46,18 @@ def perturbations(n: int, noise_m: float, noise_deg: float, seed: int) -> np.nda
     return matrices_from_xyz_ypr(xyz, ypr)
 
 
+def prior_sigma_for(noise_m: float, noise_deg: float) -> np.ndarray:
+    """(6,) [ω rad, v m] sigmas of the start's known uncertainty: uniform ±a has σ = a/√3 (what
+    a user's GNSS/IMU prior gives)."""
+    return np.concatenate([np.full(3, np.radians(noise_deg)), np.full(3, noise_m)]) / np.sqrt(3.0)
+
+
 def single_frame_trials(frames, index, camera, config: LocalizerConfig, noise_m: float, noise_deg: float,
                         trials: int, seed: int = 0, progress: bool = False) -> TrialSummary:
     """Run ``trials`` relocalizations over ``frames`` (list of (T_gt (4,4), PerceptionOutput)),
     cycling through the frames; returns the Table I row."""
     D = perturbations(trials, noise_m, noise_deg, seed)
-    # the start's uncertainty is known: uniform ±a has σ = a/√3 (a prior a user's GNSS/IMU gives)
-    prior = np.concatenate([np.full(3, np.radians(noise_deg)), np.full(3, noise_m)]) / np.sqrt(3.0)
+    prior = prior_sigma_for(noise_m, noise_deg)
     errs, ok = [], []
     for i in tqdm(range(trials), desc=f"single frame ±{noise_m} m/±{noise_deg}°", disable=not progress):
         T_gt, per = frames[i % len(frames)]

@@ -119,7 +119,9 @@ class NIGBoxPredictor(nn.Module):
 def nig_box_loss(
     nig: tuple[Tensor, Tensor, Tensor, Tensor], targets: Tensor, positive: Tensor, lam: float
 ) -> Tensor:
-    """Mean over positive RoIs and coordinates of NLL + λ·regulariser.
+    """NLL + λ·regulariser summed over the coordinates of the positive RoIs and divided by the
+    number of sampled RoIs (``R``) — torchvision's normalisation of its box loss, so the box
+    term keeps the scale of the classification term however few RoIs are positive.
 
     Args:
         nig: (γ, υ, α, β), each (R,4).
@@ -132,7 +134,7 @@ def nig_box_loss(
     y = targets[positive]
     if y.numel() == 0:
         return sum(t.sum() for t in nig) * 0.0
-    return evidential_regression_loss(y, gamma, nu, alpha, beta, lambda_det=lam)
+    return evidential_regression_loss(y, gamma, nu, alpha, beta, lambda_det=lam, reduction="sum") / positive.numel()
 
 
 def nig_pixel_variances(

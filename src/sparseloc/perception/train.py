@@ -16,9 +16,10 @@ What a run writes to ``out_dir``:
   ``config`` (the :class:`PerceptionConfig` as a dict), ``train`` (the :class:`TrainConfig`),
   ``semantic_classes``, ``detection_classes``, ``seed``;
 - ``metrics.csv``, one row per epoch (:data:`METRIC_COLUMNS`): mean training losses and the
-  validation metrics on the ``val`` split — drivable mIoU over direct + alternative (and per
-  class), traffic-light AP50, ECE (15 bins), ENCE (15 bins, box coordinates of detections matched
-  to a ground truth at IoU ≥ 0.5) — NaN where the split has no ``val`` folder;
+  validation metrics on the ``val`` split (:mod:`sparseloc.perception.validation`) — drivable mIoU
+  over direct + alternative (and per class), traffic-light AP50, ECE (15 bins), ENCE (15 bins, box
+  coordinates of detections matched to a ground truth at IoU ≥ 0.5) — NaN where the split has no
+  ``val`` folder;
 - TensorBoard event files in ``out_dir/tb`` when ``tensorboard`` imports.
 
 Determinism: the global torch RNG is reseeded from ``(seed, epoch)`` at the start of every epoch,
@@ -28,8 +29,32 @@ an uninterrupted one would have done (on the same device).
 On CUDA the forward pass runs under ``torch.autocast`` (bfloat16 where supported, else float16
 with a gradient scaler); on CPU plain float32.
 
-TODO(ddp): multi-GPU DistributedDataParallel training (DistributedSampler, rank-0 checkpoint and
-metrics) is not implemented; this trainer uses one device.
+Distributed training (PyTorch DDP): launch one process per GPU with ``torchrun``, e.g. ::
+
+    torchrun --nproc_per_node=4 -m sparseloc train --data DIR --preset paper --out RUN
+    torchrun --nnodes=2 --node_rank=0 --master_addr=HOST --master_port=29500 \
+        --nproc_per_node=8 -m sparseloc train ...    # (node_rank 1 on the other node)
+
+(``python -m torch.distributed.run`` is the same as ``torchrun``). When ``WORLD_SIZE`` > 1 every
+process initialises the process group (NCCL on CUDA with device ``cuda:LOCAL_RANK``, gloo on CPU)
+and wraps the network in ``DistributedDataParallel``:
+
+- ``batch_size`` is per process (the effective batch is ``batch_size × W``, W = ``WORLD_SIZE``;
+  scale ``lr`` yourself if wanted); an epoch of N images is ``ceil(ceil(N / W) / batch_size)``
+  steps;
+- the shuffle is a ``DistributedSampler`` whose permutation of epoch e is the single-process one
+  (``randperm`` seeded from ``(seed, e)``), dealt out round-robin: process r sees positions
+  r, r + W, … (padded with repeats when W does not divide the split), so ``--resume`` stays exact;
+  the torch RNG of process r is reseeded with the epoch seed + r;
+- BatchNorm statistics are per process (no SyncBatchNorm); DDP keeps the buffers of rank 0;
+- only rank 0 shows the progress bar and writes ``checkpoint.pt`` (the state dict of the plain
+  network, no ``module.`` prefix: it loads with and without DDP), ``metrics.csv`` and TensorBoard;
+  the training losses in ``metrics.csv`` are means over the steps of all processes;
+- validation is distributed: every process streams every W-th ``val`` image with rank 0's weights
+  and buffers, the metric accumulators are gathered and merged, giving the numbers one process
+  would give;
+- ``--resume`` reads ``RUN/checkpoint.pt`` on every process (RUN must be visible to all nodes);
+- the process group is destroyed at the end (unless it was initialised before the call).
 """
 
 from __future__ import annotations
@@ -43,17 +68,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
-import numpy as np
 import torch
+import torch.distributed as dist
 import torch.nn.functional as F
-from torch.utils.data import DataLoader
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, Subset
+from torch.utils.data.distributed import DistributedSampler
 
 from ..errors import InputError
-from .calibration import ECEAccumulator, ENCEAccumulator, SegmentationIoU, average_precision_50, box_iou
 from .config import PerceptionConfig, load_config, read_preset
 from .data import DETECTION_CLASSES, IGNORE_INDEX, SEMANTIC_CLASSES, BddPerceptionDataset, collate
 from .losses import evidential_classification_loss, kl_annealing
-from .model import EvidentialMultiTaskNet, to_perception_output
+from .model import EvidentialMultiTaskNet
+from .validation import ValidationAccumulator, accumulate, validate
 
 CHECKPOINT_FORMAT = "sparseloc.perception/1"
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -65,6 +93,8 @@ METRIC_COLUMNS = (
     "val_miou", "val_iou_direct", "val_iou_alternative", "val_ap50", "val_ece", "val_ence",
     "val_images", "seconds",
 )
+#: ECE and ENCE bins of the validation columns.
+VAL_BINS = 15
 
 
 @dataclass(frozen=True)
@@ -185,47 +215,10 @@ def _to_device(targets, device):
     return [{k: v.to(device) for k, v in t.items()} for t in targets]
 
 
-@torch.no_grad()
 def evaluate(model: EvidentialMultiTaskNet, loader: DataLoader, device: torch.device) -> dict[str, float]:
-    """Validation metrics (see module doc) in input pixels."""
-    was_training = model.training
-    model.eval()
-    seg = SegmentationIoU(3)
-    ece = ECEAccumulator(15)
-    ence = ENCEAccumulator(15)
-    dets, gts = [], []
-    n = 0
-    for images, targets in loader:
-        results = model(images.to(device))
-        for res, tgt in zip(results, targets):
-            out = to_perception_output(res)
-            lab = tgt["drivable"].numpy()
-            seg.update(out.labels, lab, ignore_index=IGNORE_INDEX)
-            ece.update(out.probs, lab, ignore_index=IGNORE_INDEX)
-            d = out.detections
-            gt = tgt["boxes"].numpy().astype(np.float64).reshape(-1, 4)
-            dets.append((d.boxes, d.scores))
-            gts.append(gt)
-            if len(d) and len(gt):
-                iou = box_iou(d.boxes, gt)
-                used = np.zeros(len(gt), dtype=bool)
-                for j in np.argsort(-d.scores, kind="stable"):
-                    g = int(np.argmax(np.where(used, -1.0, iou[j])))
-                    if iou[j, g] >= 0.5 and not used[g]:
-                        used[g] = True
-                        ence.update(d.boxes[j], d.variance[j], gt[g])
-            n += 1
-    model.train(was_training)
-    iou = seg.iou()
-    return {
-        "val_miou": seg.miou((0, 1)),
-        "val_iou_direct": float(iou[0]),
-        "val_iou_alternative": float(iou[1]),
-        "val_ap50": average_precision_50(dets, gts),
-        "val_ece": ece.ece,
-        "val_ence": ence.ence,
-        "val_images": n,
-    }
+    """Validation metrics (see module doc) in input pixels: the ``val_*`` columns of
+    ``metrics.csv`` (:func:`sparseloc.perception.validation.validate`, 15 bins)."""
+    return validate(model, loader, device, n_bins=VAL_BINS).train_metrics()
 
 
 def _nan_metrics() -> dict[str, float]:
@@ -252,6 +245,118 @@ def _summary_writer(out_dir: Path):
         return None
 
 
+# --------------------------------------------------------------------------- distributed
+
+
+@dataclass(frozen=True)
+class DistributedContext:
+    """Where this process stands in a ``torchrun`` launch; world size 1 = a single process.
+
+    ``owns_group``: this run initialised the process group (and destroys it at the end).
+    """
+
+    rank: int = 0
+    local_rank: int = 0
+    world_size: int = 1
+    owns_group: bool = False
+
+    @property
+    def enabled(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def _env_int(name: str, default: int) -> int:
+    value = os.environ.get(name, "")
+    if value == "":
+        return default
+    try:
+        return int(value)
+    except ValueError:
+        raise InputError(None, f"environment variable {name}={value!r} is not an integer") from None
+
+
+def distributed_env() -> tuple[int, int, int]:
+    """(rank, local rank, world size) from ``RANK`` / ``LOCAL_RANK`` / ``WORLD_SIZE`` (set by
+    ``torchrun``); (0, 0, 1) without them."""
+    return _env_int("RANK", 0), _env_int("LOCAL_RANK", 0), _env_int("WORLD_SIZE", 1)
+
+
+def _setup_device(device: str | torch.device | None) -> tuple[torch.device, DistributedContext]:
+    """The training device, and the process group when ``WORLD_SIZE`` > 1 (NCCL on CUDA with
+    device ``cuda:LOCAL_RANK``, gloo on CPU). An already initialised group is used as it is."""
+    rank, local_rank, world = distributed_env()
+    if world <= 1 and not (dist.is_available() and dist.is_initialized()):
+        dev = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
+        return dev, DistributedContext()
+    if not dist.is_available():
+        raise InputError(None, f"WORLD_SIZE={world} but this torch build has no torch.distributed")
+    if device is None:
+        dev = torch.device("cuda", local_rank) if torch.cuda.is_available() else torch.device("cpu")
+    else:
+        dev = torch.device(device)
+        if dev.type == "cuda" and dev.index is None:
+            dev = torch.device("cuda", local_rank)
+    if dev.type == "cuda":
+        torch.cuda.set_device(dev)
+    owns = False
+    if not dist.is_initialized():
+        if dev.type == "cuda":
+            dist.init_process_group("nccl", device_id=dev)
+        else:
+            dist.init_process_group("gloo")
+        owns = True
+    ctx = DistributedContext(dist.get_rank(), local_rank, dist.get_world_size(), owns)
+    return dev, ctx
+
+
+def _barrier(ctx: DistributedContext, device: torch.device) -> None:
+    if not ctx.enabled:
+        return
+    if device.type == "cuda":
+        dist.barrier(device_ids=[device.index])
+    else:
+        dist.barrier()
+
+
+class _TrainingStep(nn.Module):
+    """:func:`training_step_losses` as a module, so that ``DistributedDataParallel`` can wrap the
+    whole step (its forward must produce the losses for the gradient all-reduce)."""
+
+    def __init__(self, net: EvidentialMultiTaskNet, det_weight: float):
+        super().__init__()
+        self.net = net
+        self.det_weight = det_weight
+
+    def forward(self, images: torch.Tensor, targets, lambda_kl: float) -> dict[str, torch.Tensor]:
+        return training_step_losses(self.net, images, targets, lambda_kl, self.det_weight)
+
+
+def _validate(model: EvidentialMultiTaskNet, val_set, tc: TrainConfig, device: torch.device,
+              ctx: DistributedContext) -> dict[str, float]:
+    """``val_*`` metrics; distributed: every process streams every W-th image with rank 0's
+    weights and buffers, and the accumulators are merged (the same numbers as one process)."""
+    if not ctx.enabled:
+        loader = DataLoader(val_set, batch_size=tc.val_batch_size, shuffle=False,
+                            collate_fn=collate, num_workers=tc.num_workers)
+        return evaluate(model, loader, device)
+    for buf in model.buffers():  # BatchNorm statistics: rank 0's, the ones the checkpoint holds
+        dist.broadcast(buf, src=0)
+    share = Subset(val_set, range(ctx.rank, len(val_set), ctx.world_size))
+    loader = DataLoader(share, batch_size=tc.val_batch_size, shuffle=False, collate_fn=collate,
+                        num_workers=tc.num_workers)
+    acc = accumulate(model, loader, device, n_bins=VAL_BINS, first_id=ctx.rank, id_step=ctx.world_size)
+    parts: list[ValidationAccumulator | None] = [None] * ctx.world_size
+    dist.all_gather_object(parts, acc)
+    total = parts[0]
+    for part in parts[1:]:
+        total.merge(part)
+    return total.result().train_metrics()
+
+
 # --------------------------------------------------------------------------- train
 
 
@@ -270,6 +375,9 @@ def train(
 ) -> dict[str, Any]:
     """Train (or continue training) the network; see the module doc for what is written.
 
+    Under ``torchrun`` (``WORLD_SIZE`` > 1) every process runs this function; see the module doc
+    (distributed training).
+
     Args:
         data_dir: BDD100K-layout folder with a ``train`` split (and, for validation, ``val``).
         preset: preset name / TOML path, or a :class:`PerceptionConfig` (then the training
@@ -281,19 +389,19 @@ def train(
             are used (``preset`` and ``seed`` are ignored; ``train_config`` still overrides).
         seed: seed of initialisation, shuffle, augmentation and sampling.
         max_images: use only the first N images of each split.
-        progress: tqdm bar.
+        progress: tqdm bar (rank 0 only).
         train_config: overrides the preset's ``[train]`` table (a :class:`TrainConfig` or dict).
-        device: default CUDA when available, else CPU.
+        device: default CUDA when available (``cuda:LOCAL_RANK`` under torchrun), else CPU.
     Returns:
-        ``{"epoch", "iteration", "checkpoint", "metrics", "history"}`` (history: losses per step
-        of this call).
+        ``{"epoch", "iteration", "checkpoint", "metrics", "history", "rank", "world_size"}``
+        (history: this process's losses per step of this call; metrics: the last row of
+        ``metrics.csv``, the same on every process).
     Raises:
         InputError: bad data folder, preset, checkpoint, or a run folder that already holds one.
     """
     out = Path(out_dir)
     ckpt_path = out / CHECKPOINT_NAME
     metrics_path = out / METRICS_NAME
-    device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
 
     state = None
     if resume:
@@ -322,49 +430,66 @@ def train(
         val_set = BddPerceptionDataset(data_dir, "val", size, augment=False, max_images=max_images)
         if len(val_set) == 0:
             val_set = None
-    out.mkdir(parents=True, exist_ok=True)
 
-    torch.manual_seed(seed)
-    model = EvidentialMultiTaskNet(cfg).to(device)
-    # NHWC is ~10 % faster for the CPU (oneDNN) convolutions; results are the same up to rounding
-    memory_format = torch.channels_last if device.type == "cpu" else torch.contiguous_format
-    model = model.to(memory_format=memory_format)
-    model.semantic_loss = None  # L_sem is computed here (λ_s changes per iteration)
-    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-    start_epoch, iteration = 0, 0
-    if state is not None:
-        try:
-            model.load_state_dict(state["model"])
-            opt.load_state_dict(state["optimizer"])
-        except (RuntimeError, ValueError, KeyError) as e:
-            raise InputError(ckpt_path, f"checkpoint does not match its architecture: {e}") from None
-        start_epoch, iteration = int(state["epoch"]), int(state["iteration"])
-    elif metrics_path.exists():
-        metrics_path.unlink()
-
-    use_amp = device.type == "cuda"
-    amp_dtype = torch.bfloat16 if use_amp and torch.cuda.is_bf16_supported() else torch.float16
-    scaler = torch.amp.GradScaler("cuda", enabled=use_amp and amp_dtype == torch.float16)
-    writer = _summary_writer(out)
-    iters_per_epoch = math.ceil(len(train_set) / tc.batch_size)
-    total_iters = iters_per_epoch * total_epochs
-    history: list[dict[str, float]] = []
-    last_metrics: dict[str, Any] = {}
-
-    from tqdm import tqdm
-
+    device, ctx = _setup_device(device)
+    writer = None
     try:
+        if ctx.is_main:
+            out.mkdir(parents=True, exist_ok=True)
+
+        torch.manual_seed(seed)
+        model = EvidentialMultiTaskNet(cfg).to(device)
+        # NHWC is ~10 % faster for the CPU (oneDNN) convolutions; results are the same up to rounding
+        memory_format = torch.channels_last if device.type == "cpu" else torch.contiguous_format
+        model = model.to(memory_format=memory_format)
+        model.semantic_loss = None  # L_sem is computed here (λ_s changes per iteration)
+        opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+        start_epoch, iteration = 0, 0
+        if state is not None:
+            try:
+                model.load_state_dict(state["model"])
+                opt.load_state_dict(state["optimizer"])
+            except (RuntimeError, ValueError, KeyError) as e:
+                raise InputError(ckpt_path, f"checkpoint does not match its architecture: {e}") from None
+            start_epoch, iteration = int(state["epoch"]), int(state["iteration"])
+        elif ctx.is_main and metrics_path.exists():
+            metrics_path.unlink()
+
+        step: nn.Module = _TrainingStep(model, tc.det_weight)
+        sampler = None
+        if ctx.enabled:
+            step = DistributedDataParallel(step, device_ids=[device.index] if device.type == "cuda" else None)
+            # seed 0 + set_epoch(shuffle seed of the epoch): the permutation of a single-process run
+            sampler = DistributedSampler(train_set, num_replicas=ctx.world_size, rank=ctx.rank,
+                                         shuffle=True, seed=0, drop_last=False)
+
+        use_amp = device.type == "cuda"
+        amp_dtype = torch.bfloat16 if use_amp and torch.cuda.is_bf16_supported() else torch.float16
+        scaler = torch.amp.GradScaler("cuda", enabled=use_amp and amp_dtype == torch.float16)
+        writer = _summary_writer(out) if ctx.is_main else None
+        iters_per_epoch = math.ceil((len(sampler) if sampler is not None else len(train_set)) / tc.batch_size)
+        total_iters = iters_per_epoch * total_epochs
+        history: list[dict[str, float]] = []
+        last_metrics: dict[str, Any] = {}
+
+        from tqdm import tqdm
+
         for epoch in range(start_epoch, total_epochs):
             t0 = time.time()
-            torch.manual_seed(_seed_for(seed, epoch))
+            torch.manual_seed(_seed_for(seed, epoch) + ctx.rank)
             train_set.set_epoch(epoch)
-            gen = torch.Generator().manual_seed(_seed_for(seed, epoch))
-            loader = DataLoader(train_set, batch_size=tc.batch_size, shuffle=True, generator=gen,
-                                collate_fn=collate, num_workers=tc.num_workers, drop_last=False)
-            model.train()
+            if sampler is not None:
+                sampler.set_epoch(_seed_for(seed, epoch))
+                loader = DataLoader(train_set, batch_size=tc.batch_size, sampler=sampler,
+                                    collate_fn=collate, num_workers=tc.num_workers, drop_last=False)
+            else:
+                gen = torch.Generator().manual_seed(_seed_for(seed, epoch))
+                loader = DataLoader(train_set, batch_size=tc.batch_size, shuffle=True, generator=gen,
+                                    collate_fn=collate, num_workers=tc.num_workers, drop_last=False)
+            step.train()
             sums = {k: 0.0 for k in LOSS_KEYS}
             steps = 0
-            bar = tqdm(loader, desc=f"epoch {epoch + 1}/{total_epochs}", disable=not progress,
+            bar = tqdm(loader, desc=f"epoch {epoch + 1}/{total_epochs}", disable=not (progress and ctx.is_main),
                        leave=False, dynamic_ncols=True)
             for images, targets in bar:
                 images = images.to(device, non_blocking=True).contiguous(memory_format=memory_format)
@@ -373,9 +498,15 @@ def train(
                 for group in opt.param_groups:
                     group["lr"] = learning_rate(tc, iteration, total_iters)
                 with torch.autocast(device.type, dtype=amp_dtype, enabled=use_amp):
-                    losses = training_step_losses(model, images, targets, lam, tc.det_weight)
+                    losses = step(images, targets, lam)
                 loss = losses["loss"]
-                if not torch.isfinite(loss):
+                finite = bool(torch.isfinite(loss))
+                if ctx.enabled:  # stop every process together (the others would wait in backward)
+                    flag = torch.tensor([0 if finite else 1], device=device)
+                    dist.all_reduce(flag)
+                    if int(flag.item()) and finite:
+                        raise FloatingPointError(f"non-finite loss at iteration {iteration} on another process")
+                if not finite:
                     raise FloatingPointError(f"non-finite loss at iteration {iteration}: "
                                              + ", ".join(f"{k}={float(v):.4g}" for k, v in losses.items()))
                 opt.zero_grad(set_to_none=True)
@@ -397,46 +528,50 @@ def train(
                     writer.add_scalar("train/lambda_kl", lam, iteration)
                 bar.set_postfix({k.replace("loss_", ""): f"{vals[k]:.3f}" for k in LOSS_KEYS})
             bar.close()
+            if ctx.enabled:  # epoch means over the steps of all processes
+                t = torch.tensor([sums[k] for k in LOSS_KEYS] + [steps], dtype=torch.float64, device=device)
+                dist.all_reduce(t)
+                sums = {k: float(t[i]) for i, k in enumerate(LOSS_KEYS)}
+                steps = int(t[-1])
 
-            if val_set is not None:
-                vloader = DataLoader(val_set, batch_size=tc.val_batch_size, shuffle=False,
-                                     collate_fn=collate, num_workers=tc.num_workers)
-                metrics = evaluate(model, vloader, device)
-            else:
-                metrics = _nan_metrics()
+            metrics = _validate(model, val_set, tc, device, ctx) if val_set is not None else _nan_metrics()
             row = {"epoch": epoch + 1, "iteration": iteration,
                    **{f"train_{k}": sums[k] / max(steps, 1) for k in LOSS_KEYS},
                    **metrics, "seconds": round(time.time() - t0, 3)}
-            state = {
-                "format": CHECKPOINT_FORMAT,
-                "model": model.state_dict(),
-                "optimizer": opt.state_dict(),
-                "epoch": epoch + 1,
-                "iteration": iteration,
-                "config": config_to_dict(cfg),
-                "train": dataclasses.asdict(tc),
-                "semantic_classes": list(SEMANTIC_CLASSES),
-                "detection_classes": list(DETECTION_CLASSES),
-                "seed": int(seed),
-            }
-            _atomic_save(state, ckpt_path)
-            _append_metrics(metrics_path, row)
-            if writer is not None:
-                for k, v in row.items():
-                    if k.startswith("val_") and isinstance(v, float) and math.isfinite(v):
-                        writer.add_scalar(f"val/{k[4:]}", v, epoch + 1)
-                writer.flush()
+            if ctx.is_main:
+                state = {
+                    "format": CHECKPOINT_FORMAT,
+                    "model": model.state_dict(),
+                    "optimizer": opt.state_dict(),
+                    "epoch": epoch + 1,
+                    "iteration": iteration,
+                    "config": config_to_dict(cfg),
+                    "train": dataclasses.asdict(tc),
+                    "semantic_classes": list(SEMANTIC_CLASSES),
+                    "detection_classes": list(DETECTION_CLASSES),
+                    "seed": int(seed),
+                }
+                _atomic_save(state, ckpt_path)
+                _append_metrics(metrics_path, row)
+                if writer is not None:
+                    for k, v in row.items():
+                        if k.startswith("val_") and isinstance(v, float) and math.isfinite(v):
+                            writer.add_scalar(f"val/{k[4:]}", v, epoch + 1)
+                    writer.flush()
+                if progress:
+                    tqdm.write(f"epoch {epoch + 1}/{total_epochs}: loss {row['train_loss']:.4f}  "
+                               f"mIoU {row['val_miou']:.3f}  AP50 {row['val_ap50']:.3f}  "
+                               f"ECE {row['val_ece']:.3f}  ENCE {row['val_ence']:.3f}")
             last_metrics = row
-            if progress:
-                tqdm.write(f"epoch {epoch + 1}/{total_epochs}: loss {row['train_loss']:.4f}  "
-                           f"mIoU {row['val_miou']:.3f}  AP50 {row['val_ap50']:.3f}  "
-                           f"ECE {row['val_ece']:.3f}  ENCE {row['val_ence']:.3f}")
+        _barrier(ctx, device)  # every process returns once the last checkpoint is written
     finally:
         if writer is not None:
             writer.close()
+        if ctx.owns_group:
+            dist.destroy_process_group()
     return {"epoch": int(last_metrics.get("epoch", start_epoch)),
             "iteration": iteration, "checkpoint": ckpt_path, "metrics": last_metrics,
-            "history": history}
+            "history": history, "rank": ctx.rank, "world_size": ctx.world_size}
 
 
 def _load_checkpoint_dict(path: str | Path, map_location: Any = "cpu") -> dict:

@@ -168,20 +168,23 @@ def simulate_perception_dataset(out: str | Path, *, images: int = 2000, seed: in
                                 val_fraction: float = 0.2, images_per_city: int = 200,
                                 camera: CameraConfig = CameraConfig(), overwrite: bool = False,
                                 progress: bool = True) -> dict:
-    """Render a BDD100K-layout perception set; train and val come from different cities."""
+    """Render a BDD100K-layout perception set; train and val come from different cities.
+
+    ``val_fraction=1`` makes a test set: every image in ``val`` (no train split).
+    """
     from .bdd_writer import Bdd100kWriter
     from .render import Appearance, Renderer, encode_jpeg
 
-    if images < 2:
+    if images < (1 if val_fraction == 1 else 2):
         raise InputError(None, f"--images must be at least 2 (one train, one val), got {images}")
-    if not (0 < val_fraction < 1):
-        raise InputError(None, f"validation fraction must be in (0, 1), got {val_fraction}")
+    if not (0 < val_fraction <= 1):
+        raise InputError(None, f"validation fraction must be in (0, 1], got {val_fraction}")
     out = Path(out)
     stage = prepare_output(out, overwrite)
     try:
-        n_cities = max(2, int(np.ceil(images / images_per_city)))
-        n_val_cities = max(1, int(round(n_cities * val_fraction)))
-        n_val = max(1, int(round(images * val_fraction)))
+        n_cities = max(1 if val_fraction == 1 else 2, int(np.ceil(images / images_per_city)))
+        n_val_cities = n_cities if val_fraction == 1 else min(n_cities - 1, max(1, int(round(n_cities * val_fraction))))
+        n_val = images if val_fraction == 1 else max(1, int(round(images * val_fraction)))
         plan = []   # (city index, split, count)
         train_cities = n_cities - n_val_cities
         for c in range(n_cities):

@@ -1,0 +1,109 @@
+"""End to end: `reproduce` on a short drive; its numbers recomputed with outside tools."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from sparseloc.evaluation.reproduce import TABLE2_ROWS, ReproduceConfig, read_trials_csv, reproduce
+from sparseloc.perception import DEFAULT_CHECKPOINT
+
+pytestmark = pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no shipped checkpoint")
+
+CFG = ReproduceConfig(seed=5, length_km=0.12, heldout_images=6, trials=6, noise=((0.5, 2.5), (1.0, 7.5)))
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("repro")
+    logs: list[str] = []
+    rep = reproduce(out, CFG, progress=False, log=logs.append)
+    return out, rep, logs
+
+
+def test_report_has_the_documented_keys(run):
+    out, rep, _ = run
+    on_disk = json.loads((out / "report.json").read_text())
+    assert set(on_disk) >= {"table1", "table2", "calibration", "figures"}
+    assert len(on_disk["table1"]) == 2 * len(CFG.noise)
+    for row in on_disk["table1"]:
+        assert set(row) >= {"noise_m", "noise_deg", "costmap", "success_rate", "lat", "z", "yaw", "pitch", "roll"}
+        assert 0.0 <= row["success_rate"] <= 1.0
+    assert set(on_disk["table2"]) == set(TABLE2_ROWS)
+    for row in on_disk["table2"].values():
+        assert set(row["rmse"]) == set(row["mae"]) == {"lon", "lat", "z", "yaw", "pitch", "roll"}
+    assert set(on_disk["calibration"]) >= {"ece", "ence"}
+    for name in on_disk["figures"]:
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"]({name})" in (out / "report.md").read_text()
+
+
+def test_table2_recomputed_with_evo(run):
+    """Every Table II number from the saved TUM files with evo's file reader and Lie algebra."""
+    from evo.core import lie_algebra, metrics, sync, transformations
+    from evo.tools import file_interface
+
+    out, rep, _ = run
+    for name in TABLE2_ROWS:
+        d = out / "runs" / name
+        ref = file_interface.read_tum_trajectory_file(str(d / "groundtruth.tum"))
+        est = file_interface.read_tum_trajectory_file(str(d / "trajectory.tum"))
+        ref, est = sync.associate_trajectories(ref, est)
+        rel = [lie_algebra.relative_se3(a, b) for a, b in zip(ref.poses_se3, est.poses_se3)]
+        comp = np.array([[E[0, 3], E[1, 3], E[2, 3],
+                          *np.degrees(transformations.euler_from_matrix(E[:3, :3], "rzyx"))] for E in rel])
+        comp[:, 3:] = (comp[:, 3:] + 180.0) % 360.0 - 180.0
+        want = rep["table2"][name]
+        for i, c in enumerate(("lon", "lat", "z", "yaw", "pitch", "roll")):
+            assert want["rmse"][c] == pytest.approx(np.sqrt(np.mean(comp[:, i] ** 2)), rel=1e-5, abs=1e-6), (name, c)
+            assert want["mae"][c] == pytest.approx(np.mean(np.abs(comp[:, i])), rel=1e-5, abs=1e-6), (name, c)
+        ape = metrics.APE(metrics.PoseRelation.translation_part)
+        ape.process_data((ref, est))
+        ours = np.sqrt(sum(want["rmse"][c] ** 2 for c in ("lon", "lat", "z")))
+        assert ape.get_statistic(metrics.StatisticsType.rmse) == pytest.approx(ours, rel=1e-5)
+
+
+def test_table1_recomputed_from_saved_trials(run):
+    """Success rates and mean errors from the saved poses, with scipy's rotations."""
+    from scipy.spatial.transform import Rotation
+
+    out, rep, _ = run
+    trials = read_trials_csv(out / "table1_trials.csv")
+    assert len(trials) == 2 * len(CFG.noise) * CFG.trials
+    for row in rep["table1"]:
+        mine = [t for t in trials if t["noise_m"] == row["noise_m"] and t["costmap"] == row["costmap"]]
+        assert len(mine) == CFG.trials
+        ok, errs = [], []
+        for t in mine:
+            E = np.linalg.solve(t["T_gt"], t["T_final"])
+            yaw, pitch, roll = Rotation.from_matrix(E[:3, :3]).as_euler("ZYX", degrees=True)
+            good = t["points"] > 0 and abs(E[1, 3]) < 0.5 and abs(yaw) < 2.5
+            ok.append(good)
+            if good:
+                errs.append([abs(E[1, 3]), abs(E[2, 3]), abs(yaw), abs(pitch), abs(roll)])
+            # the start really is inside the row's noise box
+            S = np.linalg.solve(t["T_gt"], t["T_start"])
+            assert np.all(np.abs(S[:3, 3]) <= row["noise_m"] + 1e-9)
+        assert row["success_rate"] == pytest.approx(np.mean(ok))
+        if errs:
+            mean = np.mean(errs, axis=0)
+            for i, c in enumerate(("lat", "z", "yaw", "pitch", "roll")):
+                assert row[c] == pytest.approx(mean[i], rel=1e-5, abs=1e-7)
+
+
+def test_rerun_reuses_every_stage(run):
+    out, rep, _ = run
+    logs: list[str] = []
+    rep2 = reproduce(out, CFG, progress=False, log=logs.append)
+    text = "\n".join(logs)
+    assert "reusing" in text and "simulating" not in text and "network perception over" not in text
+    assert rep2["table1"] == rep["table1"] and rep2["table2"] == rep["table2"]
+
+
+def test_missing_checkpoint_is_a_clear_error(tmp_path):
+    from sparseloc.errors import InputError
+
+    with pytest.raises(InputError, match="nope.pt"):
+        reproduce(tmp_path, ReproduceConfig(checkpoint=str(tmp_path / "nope.pt")), progress=False, log=lambda s: None)
