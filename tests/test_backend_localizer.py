@@ -170,3 +170,21 @@ def test_sequence_without_odometry_gets_it_emulated(drive, tmp_path):
 
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert m["odometry_emulated"] is True and m["mae"]["lat"] < 0.3
+
+
+def test_dead_reckoning_composes_the_measured_steps(drive):
+    from sparseloc.datasets.odometry import read_odometry
+    from sparseloc.run import dead_reckoning, initial_pose
+
+    seq, _, _ = drive
+    res = dead_reckoning(seq, seed=4)
+    T0, _ = initial_pose(seq, seed=4)
+    assert np.allclose(res.poses[0], T0)
+    odo = read_odometry(seq.root / "odometry.txt")
+    by_end = {round(float(t), 6): d for t, d in zip(odo.t_to, odo.deltas)}
+    for k in range(1, len(seq)):
+        step = np.linalg.solve(res.poses[k - 1], res.poses[k])
+        assert np.allclose(step, by_end[round(float(seq.timestamps[k]), 6)], atol=1e-9)
+    # odometry alone drifts: worse than the oracle-driven pose graph is tested above; here it
+    # must at least not be the ground truth
+    assert res.metrics["mae"]["lon"] > 0.0

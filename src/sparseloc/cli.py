@@ -8,7 +8,7 @@ import sys
 import click
 
 from . import __version__
-from .errors import InputError
+from .errors import InputError, LocalizationError
 
 
 class _Group(click.Group):
@@ -17,7 +17,7 @@ class _Group(click.Group):
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
-        except InputError as e:
+        except (InputError, LocalizationError) as e:
             click.echo(f"error: {e}", err=True)
             ctx.exit(2)
 

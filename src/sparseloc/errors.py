@@ -16,3 +16,7 @@ class InputError(Exception):
 
 class MapError(InputError):
     """A map file that is missing, unreadable, malformed or unusable."""
+
+
+class LocalizationError(RuntimeError):
+    """The back end could not go on (e.g. a singular pose graph); the message names the frame."""

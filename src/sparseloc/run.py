@@ -19,10 +19,10 @@ import gtsam
 import numpy as np
 from tqdm import tqdm
 
-from .backend.localizer import DEFAULT_PRIOR_SIGMA, Localizer, LocalizerConfig
+from .backend.localizer import DEFAULT_PRIOR_SIGMA, Localizer, LocalizerConfig, localize_single_frame
 from .datasets import read_odometry_model
 from .datasets.sequence import Odometry, Sequence
-from .errors import InputError
+from .errors import InputError, LocalizationError
 from .evaluation import trajectory_metrics, write_tum
 from .evaluation.metrics import errors_along
 from .evaluation.plots import plot_errors_along
@@ -33,6 +33,7 @@ from .sim.odometry import OdometryModel, emulate_odometry
 from .sim.oracle import marking_mask, oracle_perception
 
 GROUNDTRUTH = "groundtruth"
+
 
 
 class OraclePerception:
@@ -110,6 +111,36 @@ def step_sigmas(odo: Odometry, model: OdometryModel) -> np.ndarray:
     return np.stack([model.step_sigma(a, b, c) for a, b, c in zip(v, w, dt)])
 
 
+def initial_pose(seq: Sequence, seed: int = 0, init_noise: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The prior pose every run of ``seq`` starts from (the first ground-truth pose with seeded
+    noise, a GNSS fix) and the sigmas of that noise (default DEFAULT_PRIOR_SIGMA / 2)."""
+    rng = np.random.default_rng(seed)
+    noise_sigma = DEFAULT_PRIOR_SIGMA / 2 if init_noise is None else np.asarray(init_noise, dtype=float)
+    xi = rng.normal(size=6) * noise_sigma
+    return seq.T_world_vehicle[0] @ gtsam.Pose3.Expmap(xi).matrix(), noise_sigma
+
+
+def dead_reckoning(seq: Sequence, seed: int = 0, init_noise: np.ndarray | None = None) -> LocalizationResult:
+    """Odometry alone: the measured steps composed from the same prior pose as
+    :func:`localize_sequence` (no map, no camera). Frames without a measured step keep the
+    previous pose. Covariances are NaN (not estimated)."""
+    if seq.T_world_vehicle is None:
+        raise InputError(seq.root, "no ground-truth poses: an initial pose is needed")
+    odo, _, emulated = odometry_for(seq, seed)
+    T, _ = initial_pose(seq, seed, init_noise)
+    step_of = {round(float(t), 6): i for i, t in enumerate(odo.t_to)}
+    N = len(seq)
+    poses = np.zeros((N, 4, 4))
+    for k in range(N):
+        i = step_of.get(round(float(seq.timestamps[k]), 6))
+        if k > 0 and i is not None:
+            T = T @ odo.deltas[i]
+        poses[k] = T
+    zeros = np.zeros(N, int)
+    return LocalizationResult(seq.timestamps.copy(), poses, np.full((N, 6, 6), np.nan), zeros, zeros,
+                              trajectory_metrics(seq.T_world_vehicle, poses), emulated)
+
+
 def localize_sequence(seq: Sequence, hd, perception: Callable[[int, Path], PerceptionOutput] | None,
                       config: LocalizerConfig = LocalizerConfig(), *, seed: int = 0,
                       init_noise: np.ndarray | None = None, progress: bool = True,
@@ -136,13 +167,15 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
                             blackout: tuple[float, float] | None = None,
                             index: MapIndex | None = None,
                             on_frame: Callable[[int, PerceptionOutput | None], None] | None = None,
-                            ) -> dict[str, LocalizationResult]:
+                            relocalize_first: bool = True) -> dict[str, LocalizationResult]:
     """Several localizers over one pass of the perception (each frame's perception runs once).
 
     Every localizer starts from the same noisy prior and gets the same odometry, so the results
     differ only by their configs (e.g. the D and D+ cost maps). ``on_frame(k, perception)`` sees
-    each frame's perception (to keep some for other experiments). Arguments as
-    :func:`localize_sequence`.
+    each frame's perception (to keep some for other experiments). With ``relocalize_first`` the
+    prior is first aligned with the first image by the single-image solver (a GNSS fix can be a
+    metre off, and the smoother alone may then settle in the neighbouring lane). Other
+    arguments as :func:`localize_sequence`.
     """
     if seq.T_world_vehicle is None:
         raise InputError(seq.root, "no ground-truth poses: an initial pose is needed (not supported yet)")
@@ -150,15 +183,17 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
         raise ValueError("no localizer configs")
     odo, model, emulated = odometry_for(seq, seed)
     sig = step_sigmas(odo, model)
-    rng = np.random.default_rng(seed)
-    noise_sigma = DEFAULT_PRIOR_SIGMA / 2 if init_noise is None else np.asarray(init_noise, dtype=float)
-    xi = rng.normal(size=6) * noise_sigma
-    T0 = seq.T_world_vehicle[0] @ gtsam.Pose3.Expmap(xi).matrix()
+    T0, noise_sigma = initial_pose(seq, seed, init_noise)
     index = index or MapIndex(hd)
+    prior_sigma = np.maximum(noise_sigma, 1e-3) * 2
+    first = perception(0, seq.images[0]) if (perception is not None and relocalize_first) else None
     locs = {}
     for name, cfg in configs.items():
         locs[name] = Localizer(hd, seq.camera, cfg, index)
-        locs[name].initialize(seq.timestamps[0], T0, np.maximum(noise_sigma, 1e-3) * 2)
+        start = T0
+        if first is not None:   # align the prior with the first image (single-image solver)
+            start = localize_single_frame(index, seq.camera, first, T0, cfg, prior_sigma=prior_sigma / 2)[0]
+        locs[name].initialize(seq.timestamps[0], start, prior_sigma)
     # odometry steps by the frame they end at
     step_of = {round(float(t), 6): i for i, t in enumerate(odo.t_to)}
     N = len(seq)
@@ -167,13 +202,20 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
     for k in tqdm(range(N), desc="localizing", unit="frame", disable=not progress):
         t = float(seq.timestamps[k])
         dark = blackout is not None and blackout[0] <= t - t0 < blackout[1]
-        p = perception(k, seq.images[k]) if (perception is not None and not dark) else None
+        if k == 0 and first is not None:
+            p = None if dark else first
+        else:
+            p = perception(k, seq.images[k]) if (perception is not None and not dark) else None
         if on_frame is not None:
             on_frame(k, p)
         i = step_of.get(round(t, 6))
         delta = odo.deltas[i] if (k > 0 and i is not None) else None
         for name, loc in locs.items():
-            est = loc.step(t, p, delta, sig[i] if i is not None else None)
+            try:
+                est = loc.step(t, p, delta, sig[i] if i is not None else None)
+            except RuntimeError as e:   # GTSAM: indeterminate (singular) linear system
+                raise LocalizationError(f"{name}: the pose graph became singular at frame {k} "
+                                        f"(t = {t:.2f} s): {str(e).strip().splitlines()[0]}") from None
             poses, covs, npts, nl = out[name]
             poses[k], covs[k], npts[k], nl[k] = est.pose, est.covariance, est.border_points, est.lights
     return {name: LocalizationResult(seq.timestamps.copy(), poses, covs, npts, nl,

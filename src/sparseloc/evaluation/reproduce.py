@@ -275,7 +275,8 @@ def reproduce(out: str | Path, config: ReproduceConfig = ReproduceConfig(), prog
     from ..datasets import read_lyft_sequence
     from ..maps import MapIndex, read_lanelet2
     from ..perception import DEFAULT_CHECKPOINT
-    from ..run import NetworkPerception, OraclePerception, localize_sequence, localize_sequence_multi, write_results
+    from ..run import (NetworkPerception, OraclePerception, dead_reckoning, localize_sequence,
+                       localize_sequence_multi, write_results)
     from ..sim.pipeline import simulate_drive_dataset, simulate_perception_dataset
 
     out = Path(out)
@@ -365,10 +366,12 @@ def reproduce(out: str | Path, config: ReproduceConfig = ReproduceConfig(), prog
         if cache.valid(stage, key, runs / name / "metrics.json"):
             continue
         cache.drop(stage)
-        log(f"[4/6] pose graph with {'oracle perception' if name == 'oracle' else 'odometry only'}")
-        per = OraclePerception(seq, index, seed=config.seed) if name == "oracle" else None
-        r = localize_sequence(seq, hd, per, LocalizerConfig(costmap="d+"), seed=config.seed, index=index,
-                              progress=progress)
+        log("[4/6] " + ("pose graph with oracle perception" if name == "oracle" else "dead reckoning (odometry only)"))
+        if name == "oracle":
+            r = localize_sequence(seq, hd, OraclePerception(seq, index, seed=config.seed),
+                                  LocalizerConfig(costmap="d+"), seed=config.seed, index=index, progress=progress)
+        else:
+            r = dead_reckoning(seq, seed=config.seed)
         write_results(runs / name, seq, r, {"perception": name})
         cache.done(stage, key)
     timings["oracle + odometry"] = time.time() - t
