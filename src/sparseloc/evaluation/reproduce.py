@@ -33,10 +33,9 @@ from typing import Any, Callable
 import numpy as np
 
 from .. import __version__
-from ..backend.localizer import LocalizerConfig, localize_single_frame
+from ..backend.localizer import LocalizerConfig
 from ..errors import InputError
-from ..geometry import pose_error
-from .single_frame import SUCCESS_LAT_M, SUCCESS_YAW_DEG, perturbations, prior_sigma_for
+from .single_frame import SUCCESS_LAT_M, SUCCESS_YAW_DEG, single_frame_trials
 
 # PAPER §7, for the report.
 PAPER_TABLE1 = [
@@ -130,34 +129,12 @@ def table1_rows(frames: list[tuple[np.ndarray, Any]], index, camera, noise, tria
     Returns (rows, trials): rows as in ``report.json["table1"]``; one dict per trial with the
     ground truth, start and final poses (flattened 4×4, row-major) for an outside check.
     """
-    from tqdm import tqdm
-
     rows, log = [], []
     for r, (nm, nd) in enumerate(noise):
-        D = perturbations(trials, nm, nd, seed + r)
-        prior = prior_sigma_for(nm, nd)
-        for costmap in ("D", "D+"):
-            cfg = LocalizerConfig(costmap=costmap.lower())
-            errs, ok = [], []
-            for i in tqdm(range(trials), desc=f"Table I ±{nm} m/±{nd}° {costmap}", unit="trial",
-                          disable=not progress, leave=False):
-                T_gt, per = frames[i % len(frames)]
-                T_start = T_gt @ D[i]
-                T, _, n = localize_single_frame(index, camera, per, T_start, cfg, prior_sigma=prior)
-                e = pose_error(T_gt, T)
-                good = bool(n > 0 and abs(e.lat) < SUCCESS_LAT_M and abs(np.degrees(e.yaw)) < SUCCESS_YAW_DEG)
-                ok.append(good)
-                if good:
-                    errs.append(np.abs(e.as_array(degrees=True)))
-                log.append({"noise_m": nm, "noise_deg": nd, "costmap": costmap, "trial": i,
-                            "frame": int(i % len(frames)), "points": int(n), "success": good,
-                            "T_gt": T_gt.ravel().tolist(), "T_start": T_start.ravel().tolist(),
-                            "T_final": np.asarray(T).ravel().tolist()})
-            E = np.array(errs).reshape(-1, 6)
-            mean = E.mean(axis=0) if len(E) else np.full(6, np.nan)
-            rows.append({"noise_m": nm, "noise_deg": nd, "costmap": costmap, "trials": trials,
-                         "success_rate": float(np.mean(ok)),
-                         **{c: float(mean[COMPONENTS.index(c)]) for c in ("lat", "z", "yaw", "pitch", "roll")}})
+        for costmap in ("d", "d+"):
+            row = single_frame_trials(frames, index, camera, LocalizerConfig(costmap=costmap), nm, nd,
+                                      trials, seed=seed + r, progress=progress, log=log)
+            rows.append(row.as_dict())
     return rows, log
 
 
@@ -400,7 +377,7 @@ def reproduce(out: str | Path, config: ReproduceConfig = ReproduceConfig(), prog
         from .trajectory import read_tum
 
         trajectories[name] = read_tum(runs / name / "trajectory.tum")[1]
-    figures = make_figures(out, seq, index, trajectories, ckpt)
+    figures = make_figures(out, seq, index, trajectories, ckpt, config.figure_frames)
     cal = json.loads((out / "calibration.json").read_text())
     figures.insert(2, "calibration.png")
     timings["figures"] = time.time() - t
@@ -429,7 +406,7 @@ def calibration_stage(checkpoint: Path, data_dir: Path, plot_path: Path) -> dict
     return summary
 
 
-def make_figures(out: Path, seq, index, trajectories: dict, ckpt: Path) -> list[str]:
+def make_figures(out: Path, seq, index, trajectories: dict, ckpt: Path, figure_frames: int = 4) -> list[str]:
     """reprojection.png, errors.png, softmax_vs_evidential.png; returns the names written."""
     import cv2
 
@@ -440,7 +417,7 @@ def make_figures(out: Path, seq, index, trajectories: dict, ckpt: Path) -> list[
 
     names = []
     net = Perception.from_checkpoint(ckpt)
-    ks = np.linspace(0, len(seq) - 1, 6).round().astype(int)[1:-1]
+    ks = np.linspace(0, len(seq) - 1, figure_frames + 2).round().astype(int)[1:-1]
     images = []
     for k in ks:
         img = cv2.imread(str(seq.images[k]), cv2.IMREAD_COLOR)

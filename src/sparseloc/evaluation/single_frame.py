@@ -53,21 +53,31 @@ def prior_sigma_for(noise_m: float, noise_deg: float) -> np.ndarray:
 
 
 def single_frame_trials(frames, index, camera, config: LocalizerConfig, noise_m: float, noise_deg: float,
-                        trials: int, seed: int = 0, progress: bool = False) -> TrialSummary:
+                        trials: int, seed: int = 0, progress: bool = False,
+                        log: list | None = None) -> TrialSummary:
     """Run ``trials`` relocalizations over ``frames`` (list of (T_gt (4,4), PerceptionOutput)),
-    cycling through the frames; returns the Table I row."""
+    cycling through the frames; returns the Table I row. With ``log`` every trial is appended
+    to it as a dict (frame, points, success, and the ground-truth, start and final poses)."""
     D = perturbations(trials, noise_m, noise_deg, seed)
     prior = prior_sigma_for(noise_m, noise_deg)
+    name = "D+" if config.costmap == "d+" else "D"
     errs, ok = [], []
-    for i in tqdm(range(trials), desc=f"single frame ±{noise_m} m/±{noise_deg}°", disable=not progress):
+    for i in tqdm(range(trials), desc=f"single frame ±{noise_m} m/±{noise_deg}° {name}", unit="trial",
+                  disable=not progress, leave=False):
         T_gt, per = frames[i % len(frames)]
-        T, _, n = localize_single_frame(index, camera, per, T_gt @ D[i], config, prior_sigma=prior)
+        T_start = T_gt @ D[i]
+        T, _, n = localize_single_frame(index, camera, per, T_start, config, prior_sigma=prior)
         e = pose_error(T_gt, T)
         good = bool(n > 0 and abs(e.lat) < SUCCESS_LAT_M and abs(np.degrees(e.yaw)) < SUCCESS_YAW_DEG)
         ok.append(good)
         if good:
             errs.append(np.abs(e.as_array(degrees=True)))
+        if log is not None:
+            log.append({"noise_m": noise_m, "noise_deg": noise_deg, "costmap": name, "trial": i,
+                        "frame": int(i % len(frames)), "points": int(n), "success": good,
+                        "T_gt": np.asarray(T_gt).ravel().tolist(), "T_start": T_start.ravel().tolist(),
+                        "T_final": np.asarray(T).ravel().tolist()})
     E = np.array(errs).reshape(-1, 6)
     mean = E.mean(axis=0) if len(E) else np.full(6, np.nan)
-    return TrialSummary(noise_m, noise_deg, config.costmap, trials, float(np.mean(ok)), float(mean[1]),
+    return TrialSummary(noise_m, noise_deg, name, trials, float(np.mean(ok)), float(mean[1]),
                         float(mean[2]), float(mean[3]), float(mean[4]), float(mean[5]))
