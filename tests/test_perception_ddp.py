@@ -22,7 +22,7 @@ from torch.utils.data import DataLoader
 from sparseloc.perception.data import BddPerceptionDataset, collate
 from sparseloc.perception.inference import Perception
 from sparseloc.perception.train import _seed_for, distributed_env, evaluate
-from test_perception_train import TINY, make_set
+from test_perception_train import make_set, write_tiny_preset
 
 EPOCHS, SEED, N_TRAIN = 2, 5, 4
 
@@ -64,16 +64,7 @@ LAUNCHER = textwrap.dedent('''
 
 
 def _preset(path: Path) -> Path:
-    lines = ["[perception]", 'name = "tiny"']
-    sections: dict[str, list[str]] = {}
-    for key, value in TINY.items():
-        sec, sub = key.split(".")
-        sections.setdefault(sec, []).append(f"{sub} = {value}")
-    for sec, kv in sections.items():
-        lines += [f"[perception.{sec}]", *kv]
-    lines += ["[train]", "batch_size = 2", "val_batch_size = 2", f"epochs = {EPOCHS}"]
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    return write_tiny_preset(path, {"batch_size": 2, "val_batch_size": 2, "epochs": EPOCHS})
 
 
 def _state_hash(state: dict) -> str:

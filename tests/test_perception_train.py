@@ -30,6 +30,20 @@ TINY = tiny_network(H, W, **{"rpn.pre_nms_top_n_train": 200, "rpn.post_nms_top_n
 TC = {"batch_size": 2, "val_batch_size": 2, "lr": 1e-3}
 
 
+def write_tiny_preset(path: Path, train: dict) -> Path:
+    """A preset TOML file with the tiny network (``TINY``) and the given ``[train]`` values."""
+    lines = ["[perception]", 'name = "tiny"']
+    sections: dict[str, list[str]] = {}
+    for key, value in TINY.items():
+        sec, sub = key.split(".")
+        sections.setdefault(sec, []).append(f"{sub} = {value}")
+    for sec, kv in sections.items():
+        lines += [f"[perception.{sec}]", *kv]
+    lines += ["[train]", *(f"{k} = {v}" for k, v in train.items())]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
 def tiny_cfg():
     return override(load_config("cpu"), TINY)
 
@@ -260,16 +274,7 @@ def test_cli_train_help_and_errors(tmp_path):
 
 
 def test_cli_train_runs(tmp_path, data_dir):
-    preset = tmp_path / "tiny.toml"
-    lines = ["[perception]", 'name = "tiny"']
-    sections: dict[str, list[str]] = {}
-    for key, value in TINY.items():
-        sec, sub = key.split(".")
-        sections.setdefault(sec, []).append(f"{sub} = {value}")
-    for sec, kv in sections.items():
-        lines += [f"[perception.{sec}]", *kv]
-    lines += ["[train]", "batch_size = 2", "epochs = 1"]
-    preset.write_text("\n".join(lines) + "\n")
+    preset = write_tiny_preset(tmp_path / "tiny.toml", {"batch_size": 2, "epochs": 1})
     run = tmp_path / "run"
     r = CliRunner().invoke(main, ["train", "--data", str(data_dir), "--preset", str(preset),
                                   "--out", str(run), "--max-images", "2", "--seed", "1"])

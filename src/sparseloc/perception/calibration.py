@@ -24,6 +24,7 @@ __all__ = [
     "SegmentationIoU",
     "average_precision_50",
     "box_iou",
+    "voc_ap",
 ]
 
 
@@ -336,6 +337,17 @@ def average_precision_50(
         if ious[j] >= iou_threshold and not matched[img_ids[d]][j]:
             matched[img_ids[d]][j] = True
             tp[rank] = 1.0
+    return voc_ap(tp, n_gt)
+
+
+def voc_ap(tp: np.ndarray, n_gt: int) -> float:
+    """PASCAL VOC area under the precision envelope.
+
+    Args:
+        tp: (D,) 1 for a true positive, 0 for a false positive, detections in descending score.
+        n_gt: number of ground-truth boxes (> 0).
+    Returns: Σ (r_i − r_{i−1}) · max_{r ≥ r_i} precision(r).
+    """
     ctp = np.cumsum(tp)
     recall = ctp / n_gt
     precision = ctp / np.arange(1, len(tp) + 1)

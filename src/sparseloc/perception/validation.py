@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .calibration import ECEAccumulator, ENCEAccumulator, SegmentationIoU, box_iou
+from .calibration import ECEAccumulator, ENCEAccumulator, SegmentationIoU, box_iou, voc_ap
 from .data import IGNORE_INDEX
 from .model import to_perception_output
 from .output import ALTERNATIVE, DIRECT, NUM_CLASSES, PerceptionOutput
@@ -261,14 +261,7 @@ class ValidationAccumulator:
         ids = np.concatenate(self._image_ids)
         pos = np.concatenate([np.arange(len(s)) for s in self._scores])
         order = np.lexsort((pos, ids, -scores))  # score descending, then image, then position
-        ctp = np.cumsum(tp[order])
-        recall = ctp / self.gt_boxes
-        precision = ctp / np.arange(1, len(order) + 1)
-        mrec = np.concatenate([[0.0], recall, [1.0]])
-        mpre = np.concatenate([[0.0], precision, [0.0]])
-        mpre = np.maximum.accumulate(mpre[::-1])[::-1]
-        step = np.nonzero(mrec[1:] != mrec[:-1])[0]
-        return float(np.sum((mrec[step + 1] - mrec[step]) * mpre[step + 1]))
+        return voc_ap(tp[order], self.gt_boxes)
 
     def result(self) -> ValidationResult:
         iou = self.seg.iou()
