@@ -374,3 +374,33 @@ def test_half_scale_keeps_thin_ridges_not_blobs(seed):
     half = costmap_dplus(perception, CostMapConfig(scale=0.5))
     grown = cv2.dilate(full.border.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     assert np.mean(grown[half.border]) > 0.99
+
+
+def test_ridges_are_the_white_top_hat_with_a_disc():
+    from scipy import ndimage
+
+    from sparseloc.costmap.borders import ridges
+
+    rng = np.random.default_rng(4)
+    u = rng.random((40, 60)).astype(np.float32)
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7)).astype(bool)
+    ref = u - ndimage.grey_opening(u, footprint=disc, mode="nearest")
+    assert np.allclose(ridges(u, 7), ref, atol=1e-6)
+    assert ridges(u, 2) is u
+
+
+def test_ridge_borders_drop_plateaus_and_keep_thin_lines():
+    """A lane of u = 0.6 (a region the network cannot classify) crossed by a thin line of 0.9:
+    Otsu on u takes the whole plateau, Otsu on its ridges only the line."""
+    from sparseloc.costmap.borders import uncertainty_borders
+
+    u = np.full((60, 80), 0.05, np.float32)
+    u[10:50, 10:70] = 0.6
+    u[:, 39:41] = 0.9
+    lane = np.ones_like(u)
+    plain, _ = uncertainty_borders(u, lane, 0.2)
+    thin, _ = uncertainty_borders(u, lane, 0.2, ridge_width=9)
+    assert plain[30, 20] == 255 and plain[30, 40] == 255
+    assert thin[30, 20] == 0 and thin[30, 40] == 255
+    off_line = np.count_nonzero(thin[:, :38]) + np.count_nonzero(thin[:, 42:])
+    assert off_line <= 40 < np.count_nonzero(plain[:, :38])    # only the plateau's corners remain

@@ -123,3 +123,22 @@ def test_odometry_rejects_bad_input(drive):
         emulate_odometry(drive.poses, drive.timestamps[::-1])
     with pytest.raises(ValueError):
         DriveConfig(length_m=-1)
+
+
+def test_light_weighted_sampling_favours_frames_with_lights_in_view(world, drive):
+    from sparseloc.maps import MapIndex
+    from sparseloc.sim.pipeline import CameraConfig, lights_in_view, sample_frames
+
+    cam = CameraConfig().camera()
+    n = lights_in_view(drive, world.map, cam)
+    # independent count: lights facing the camera whose centre projects into the image ≤ 80 m
+    index = MapIndex(world.map)
+    k = int(np.argmax(n))
+    assert n[k] == len(index.visible(drive.poses[k], cam, max_range=80.0).lights) > 0
+    assert 0 < np.count_nonzero(n) < len(n)
+    uniform = [n[sample_frames(drive, world.map, cam, 60, 0.0, np.random.default_rng(s))].mean() for s in range(20)]
+    weighted = [n[sample_frames(drive, world.map, cam, 60, 5.0, np.random.default_rng(s))].mean() for s in range(20)]
+    assert np.mean(weighted) > 1.5 * np.mean(uniform)
+    f = sample_frames(drive, world.map, cam, 60, 5.0, np.random.default_rng(0))
+    assert len(np.unique(f)) == 60 and np.all(np.diff(f) > 0)
+    assert np.array_equal(f, sample_frames(drive, world.map, cam, 60, 5.0, np.random.default_rng(0)))

@@ -229,6 +229,41 @@ def calibration_cmd(data_dir, split, checkpoint, bins, max_images, as_json, plot
         click.echo(f"plot in {plot_path}")
 
 
+@main.command("recalibrate")
+@click.option("--checkpoint", required=True, type=click.Path(dir_okay=False), metavar="CKPT",
+              help="Evidential network checkpoint (sparseloc train).")
+@click.option("--data", "data_dir", required=True, type=click.Path(file_okay=False), metavar="DIR",
+              help="BDD100K-layout folder whose --split is held back from training.")
+@click.option("--split", default="val", show_default=True, help="Split to fit on.")
+@click.option("--out", default=None, type=click.Path(dir_okay=False), metavar="CKPT",
+              help="Checkpoint to write. Default: CKPT itself.")
+@click.option("--max-images", type=click.IntRange(min=1), default=None, help="Use only the first N images.")
+@click.option("--bins", default=15, show_default=True, type=click.IntRange(min=1), help="ECE / ENCE bins.")
+def recalibrate_cmd(checkpoint, data_dir, split, out, max_images, bins) -> None:
+    """Fit the size of the network's uncertainties on held-back images and store it in the checkpoint.
+
+    
+    semantic  evidence e -> c*e, c minimising the ECE (the arg-max, hence mIoU, is unchanged)
+    boxes     variance v -> a*v^b, (a, b) minimising the ENCE of matched boxes
+    `sparseloc train` does this on its val split after the last epoch; run it again after
+    fine-tuning or to fit on other data. Every command that loads the checkpoint applies it.
+    """
+    from .perception.recalibration import recalibrate_checkpoint
+
+    rc, s = recalibrate_checkpoint(checkpoint, data_dir, split, out, max_images=max_images, bins=bins,
+                                   progress=True)
+
+    def pct(x):
+        return "n/a" if x is None or x != x else f"{100 * x:.2f} %"
+
+    click.echo(f"fitted on {s['images']} images of {data_dir} [{split}] "
+               f"({s['pixels']} pixels, {s['box_coordinates'] // 4} matched boxes)")
+    click.echo(f"  evidence x {rc.evidence_scale:.4g}        ECE  {pct(s['ece_before'])} -> {pct(s['ece_after'])}")
+    click.echo(f"  variance {rc.variance_scale:.4g} * v^{rc.variance_power:.3g}   "
+               f"ENCE {pct(s['ence_before'])} -> {pct(s['ence_after'])}")
+    click.echo(f"checkpoint in {s['checkpoint']}")
+
+
 @main.group()
 def simulate() -> None:
     """The proving ground: simulated cities (or a real Lanelet2 map), drives, odometry and
@@ -267,8 +302,10 @@ def simulate_drive_cmd(out, seed, length_km, map_path, fps, overwrite) -> None:
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder to write (new or empty).")
 @click.option("--images", default=2000, show_default=True, help="Number of images (train + val).")
 @click.option("--seed", default=0, show_default=True, help="Seed of the cities and drives.")
+@click.option("--light-weight", default=3.0, show_default=True,
+              help="Favour frames with traffic lights in view: probability ∝ 1 + W·lights (0 = uniform).")
 @click.option("--overwrite", is_flag=True, help="Replace an earlier simulation in --out.")
-def simulate_perception_cmd(out, images, seed, overwrite) -> None:
+def simulate_perception_cmd(out, images, seed, light_weight, overwrite) -> None:
     """Render a BDD100K-layout perception set from many cities and random drives.
 
     \b
@@ -279,7 +316,10 @@ def simulate_perception_cmd(out, images, seed, overwrite) -> None:
     """
     from .sim.pipeline import simulate_perception_dataset
 
-    m = simulate_perception_dataset(out, images=images, seed=seed, overwrite=overwrite)
+    if not light_weight >= 0:
+        raise click.BadParameter(f"must be ≥ 0, got {light_weight}", param_hint="--light-weight")
+    m = simulate_perception_dataset(out, images=images, seed=seed, light_weight=light_weight,
+                                    overwrite=overwrite)
     click.echo(f"wrote {m['images']['train']} train and {m['images']['val']} val images from "
                f"{m['cities']} cities to {out}")
 

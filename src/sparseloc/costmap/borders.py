@@ -44,18 +44,41 @@ def uncertainty_to_uint8(u: np.ndarray) -> tuple[np.ndarray, float, float]:
     return cv2.convertScaleAbs(u, alpha=alpha, beta=-lo * alpha), float(lo), float(hi)
 
 
+def ridges(u: np.ndarray, width: int) -> np.ndarray:
+    """White top-hat of u: u minus its grey opening with a ``width``×``width`` disc.
+
+    What is left is the bright structure narrower than the disc (the thin ridges of u along
+    class borders) standing above its surroundings; plateaus wider than the disc (a whole lane
+    the network is unsure of) drop to ~0. ``width`` < 3 returns u unchanged.
+
+    Args:
+        u: (H,W) float32.
+        width: disc diameter in pixels (made odd).
+    Returns:
+        (H,W) float32 ≥ 0 (or u itself).
+    """
+    if width < 3:
+        return u
+    k = int(width) | 1
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+    return cv2.morphologyEx(u, cv2.MORPH_TOPHAT, disc, borderType=cv2.BORDER_REPLICATE)
+
+
 def uncertainty_borders(u: np.ndarray, lane_prob: np.ndarray,
-                        lane_prob_min: float) -> tuple[np.ndarray, float]:
+                        lane_prob_min: float, ridge_width: int = 0) -> tuple[np.ndarray, float]:
     """D+ border image: Otsu-high uncertainty on lane pixels (PAPER §3, step 1).
 
     Args:
         u: (H,W) float32 uncertainty K/S.
         lane_prob: (H,W) float32 P(direct) + P(alternative).
         lane_prob_min: pixels with lane_prob below this are non-lane and dropped.
+        ridge_width: when ≥ 3, Otsu runs on :func:`ridges` of u (disc of this diameter, px)
+            instead of u itself, so that broad regions of high u do not become "borders".
     Returns:
-        border (H,W) uint8 (255 = border), and the Otsu threshold in units of u (inf when u is
-        constant: nothing is "high", no border).
+        border (H,W) uint8 (255 = border), and the Otsu threshold in units of u (of its ridges
+        with ``ridge_width``; inf when constant: nothing is "high", no border).
     """
+    u = ridges(u, ridge_width)
     u8, lo, hi = uncertainty_to_uint8(u)
     if not hi > lo:
         return np.zeros(u.shape, np.uint8), float("inf")

@@ -2,9 +2,10 @@
 
 ``D+`` (:func:`costmap_dplus`, the paper's C_unc):
 
-1. Border image: pixels whose uncertainty u is above Otsu's threshold of the frame's u
-   (:func:`~sparseloc.costmap.borders.uncertainty_borders`), and that are lane pixels,
-   P(direct) + P(alternative) >= ``lane_prob_min``.
+1. Border image: pixels whose uncertainty ridge (u minus its grey opening with a disc of
+   ``ridge_width``: the thin bright lines of u, not its broad plateaus) is above Otsu's threshold
+   of the frame's ridges (:func:`~sparseloc.costmap.borders.uncertainty_borders`), and that are
+   lane pixels, P(direct) + P(alternative) >= ``lane_prob_min``. ``ridge_width = 0``: Otsu on u.
 2. C_s = Euclidean distance to the nearest border pixel (``cv2.distanceTransform``, DIST_L2,
    DIST_MASK_PRECISE), in full-resolution pixels, capped at ``cap``.
 3. Combined with the probabilities (``combine``; the paper does not say how):
@@ -73,6 +74,13 @@ class CostMapConfig:
             D; at ±1.0 m/±7.5°: 19 %, 16 %, 14 % (D: 19 %). The probability terms did not help,
             so the simplest mode stays.
         lane_prob_min: D+ keeps only border pixels with P(direct) + P(alternative) >= this.
+        ridge_width: D+ thresholds the ridges of u (white top-hat with a disc this wide, in
+            full-resolution px; see :func:`~sparseloc.costmap.borders.ridges`) rather than u.
+            Default 0 = Otsu on u itself, as the paper states it, kept by measurement: with the
+            shipped network (whose u is high over whole lanes it cannot tell apart) the ridges
+            are thin, clean lines, but single-frame success on 40 frames of the demo drive (80
+            trials per row) fell from 93/61/38 % (±0.5/0.75/1.0 m) to 82/51/34 % with 14 px
+            (lat error 0.19 → 0.15 m): the broad bands give a wider basin of attraction.
         scale: build resolution as a fraction of the image's, in (0, 1]. Default 0.5: meets
             the 2 ms budget (full resolution takes 3.5–5 ms), costs within ~0.5 px.
         smooth_sigma: Gaussian blur of the final cost (0: none).
@@ -87,6 +95,7 @@ class CostMapConfig:
     cap: float = 20.0
     combine: str = "dist"
     lane_prob_min: float = 0.2
+    ridge_width: float = 0.0
     scale: float = 0.5
     smooth_sigma: float = 1.0
     prob_weight: float = 0.05
@@ -102,7 +111,7 @@ class CostMapConfig:
             raise ValueError(f"cost map: cap must be > 0, got {self.cap}")
         if not 0.0 < self.scale <= 1.0:
             raise ValueError(f"cost map: scale must be in (0, 1], got {self.scale}")
-        for name in ("smooth_sigma", "prob_weight", "conf_offset", "outside_ramp"):
+        for name in ("smooth_sigma", "prob_weight", "conf_offset", "outside_ramp", "ridge_width"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"cost map: {name} must be finite and >= 0, got {v}")
@@ -313,7 +322,8 @@ def costmap_dplus(perception: PerceptionOutput, config: CostMapConfig = CostMapC
     _check_finite("uncertainty", u)
     u = _maxpool(u, size)
 
-    border, _ = uncertainty_borders(u, lane, config.lane_prob_min)
+    border, _ = uncertainty_borders(u, lane, config.lane_prob_min,
+                                    int(round(config.ridge_width * (size[0] / width + size[1] / height) / 2)))
     if cv2.countNonZero(border) == 0:
         return _constant(width, height, size, unit, config, "d+", config.combine)
     cost = _distance(border, unit, config.cap, config.precise)

@@ -29,6 +29,7 @@ from .config import PerceptionConfig
 from .data import resize_image, to_tensor
 from .model import EvidentialMultiTaskNet
 from .output import Detections, PerceptionOutput
+from .recalibration import Recalibration
 from .train import CHECKPOINT_NAME, _load_checkpoint_dict, config_from_dict
 
 
@@ -84,6 +85,10 @@ class Perception:
             raise InputError(path, f"weights do not fit the architecture of its config ({_describe(cfg)}): "
                                    f"{problem}; was it written with another preset or edited?")
         model.load_state_dict(weights)
+        try:
+            model.recalibration = Recalibration.from_dict(state.get("recalibration"))
+        except (TypeError, ValueError, AttributeError) as e:
+            raise InputError(path, f"checkpoint holds an invalid recalibration: {e}") from None
         p = cls(model, device, batch_size)
         p.semantic_classes = list(state.get("semantic_classes", p.semantic_classes))
         try:

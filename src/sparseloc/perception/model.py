@@ -14,7 +14,8 @@ cross-entropy), ``loss_box_nig`` (NIG NLL + 0.04·regulariser), and ``loss_seman
 returns the semantic output (B,K,H,W) for a loss computed outside. Weighting (L_sem + 15·L_det)
 is the trainer's job.
 
-Eval: ``forward(images)`` returns per image ``{"evidence" (K,H,W) ≥ 0 | "logits" (K,H,W),
+Eval: ``forward(images)`` (after the model's ``recalibration``, identity unless fitted, see
+``perception/recalibration.py``) returns per image ``{"evidence" (K,H,W) ≥ 0 | "logits" (K,H,W),
 "boxes" (N,4), "scores" (N,), "labels" (N,), "var_aleatoric" (N,4), "var_epistemic" (N,4)}``;
 :func:`to_perception_output` turns one of them into a :class:`PerceptionOutput`.
 """
@@ -36,6 +37,7 @@ from .backbone import LEVEL_NAMES, BackboneWithFPN
 from .config import PerceptionConfig
 from .heads import EvidentialRoIHeads, NIGBoxPredictor, SemanticHead
 from .output import Detections, PerceptionOutput
+from .recalibration import Recalibration
 
 #: ``semantic_loss(output (B,K,H,W), target (B,H,W) long) -> scalar``
 SemanticLoss = Callable[[Tensor, Tensor], Tensor]
@@ -63,6 +65,8 @@ class EvidentialMultiTaskNet(nn.Module):
         if semantic_loss is None and cfg.semantic.mode == "softmax":
             semantic_loss = _cross_entropy
         self.semantic_loss = semantic_loss
+        #: post-hoc maps of the eval outputs (evidence, box variances); identity until fitted
+        self.recalibration = Recalibration()
 
         self.backbone = BackboneWithFPN(cfg.backbone.name, cfg.fpn.channels, cfg.backbone.weights)
         c = self.backbone.out_channels
@@ -157,8 +161,16 @@ class EvidentialMultiTaskNet(nn.Module):
         if self.training:
             return self.forward_train(images, targets)[0]  # type: ignore[arg-type]
         semantic, detections, _ = self._shared(images, None)
-        key = "evidence" if self.cfg.semantic.mode == "evidential" else "logits"
-        return [{key: semantic[i], **det} for i, det in enumerate(detections)]
+        rc = self.recalibration
+        if self.cfg.semantic.mode == "evidential":
+            semantic, key = rc.evidence(semantic), "evidence"
+        else:
+            key = "logits"
+        out = []
+        for i, det in enumerate(detections):
+            va, ve = rc.variances(det["var_aleatoric"], det["var_epistemic"])
+            out.append({key: semantic[i], **det, "var_aleatoric": va, "var_epistemic": ve})
+        return out
 
 
 def to_perception_output(result: dict[str, Tensor]) -> PerceptionOutput:

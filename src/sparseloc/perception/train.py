@@ -81,6 +81,7 @@ from .config import PerceptionConfig, load_config, read_preset
 from .data import DETECTION_CLASSES, IGNORE_INDEX, SEMANTIC_CLASSES, BddPerceptionDataset, collate
 from .losses import evidential_classification_loss, kl_annealing
 from .model import EvidentialMultiTaskNet
+from .recalibration import collect, fit
 from .validation import ValidationAccumulator, accumulate, validate
 
 CHECKPOINT_FORMAT = "sparseloc.perception/1"
@@ -376,7 +377,9 @@ def train(
     """Train (or continue training) the network; see the module doc for what is written.
 
     Under ``torchrun`` (``WORLD_SIZE`` > 1) every process runs this function; see the module doc
-    (distributed training).
+    (distributed training). After the last epoch an evidential network's uncertainties are
+    recalibrated on the val split (:mod:`~sparseloc.perception.recalibration`) and the maps are
+    stored in the checkpoint (``recalibration``, ``recalibration_fit``).
 
     Args:
         data_dir: BDD100K-layout folder with a ``train`` split (and, for validation, ``val``).
@@ -563,6 +566,23 @@ def train(
                                f"mIoU {row['val_miou']:.3f}  AP50 {row['val_ap50']:.3f}  "
                                f"ECE {row['val_ece']:.3f}  ENCE {row['val_ence']:.3f}")
             last_metrics = row
+        finished = bool(last_metrics) and last_metrics["epoch"] == total_epochs
+        if (finished and ctx.is_main and val_set is not None and state is not None
+                and cfg.semantic.mode == "evidential"):
+            # the size of the uncertainties, fitted on the val split (perception/recalibration.py)
+            loader = DataLoader(val_set, batch_size=tc.val_batch_size, shuffle=False,
+                                collate_fn=collate, num_workers=tc.num_workers)
+            samples = collect(model, loader, device, seed=seed)
+            rc, fit_summary = fit(samples)
+            model.recalibration = rc
+            state["recalibration"] = rc.to_dict()
+            state["recalibration_fit"] = {**fit_summary, "split": "val", "images": len(val_set)}
+            _atomic_save(state, ckpt_path)
+            if progress:
+                tqdm.write(f"recalibrated on val: evidence x {rc.evidence_scale:.3g} (ECE "
+                           f"{fit_summary['ece_before']:.3f} -> {fit_summary['ece_after']:.3f}), variance "
+                           f"{rc.variance_scale:.3g}·v^{rc.variance_power:.2g} (ENCE "
+                           f"{fit_summary['ence_before']:.3f} -> {fit_summary['ence_after']:.3f})")
         _barrier(ctx, device)  # every process returns once the last checkpoint is written
     finally:
         if writer is not None:

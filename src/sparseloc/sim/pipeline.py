@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from ..errors import InputError
 from ..geometry import PinholeCamera, forward_camera_extrinsic
-from ..maps import read_lanelet2, write_lanelet2
+from ..maps import MapIndex, read_lanelet2, write_lanelet2
 from .city import CityConfig, generate_city
 from .dress import dress_map
 from .drive import DriveConfig, simulate_drive
@@ -164,13 +164,22 @@ def simulate_drive_dataset(out: str | Path, *, seed: int = 0, length_km: float =
         raise
 
 
+# Cities of the perception sets: every intersection signalised, every approach with a second
+# (mast-arm) head, so that the few, small traffic lights are seen often enough to learn.
+PERCEPTION_CITY = CityConfig(blocks_x=4, blocks_y=4, light_prob_x=1.0, light_prob_t=1.0, mast_arm_prob=1.0)
+
+
 def simulate_perception_dataset(out: str | Path, *, images: int = 2000, seed: int = 0,
                                 val_fraction: float = 0.2, images_per_city: int = 200,
+                                light_weight: float = 3.0,
                                 camera: CameraConfig = CameraConfig(), overwrite: bool = False,
                                 progress: bool = True) -> dict:
     """Render a BDD100K-layout perception set; train and val come from different cities.
 
     ``val_fraction=1`` makes a test set: every image in ``val`` (no train split).
+    ``light_weight``: frames are drawn from a drive three times longer than needed, each with
+    probability ∝ ``1 + light_weight · (traffic lights in view within 80 m)`` (0 = uniform), so
+    that the set holds more lights than driving alone shows (they are few and small).
     """
     from .bdd_writer import Bdd100kWriter
     from .render import Appearance, Renderer, encode_jpeg
@@ -203,18 +212,19 @@ def simulate_perception_dataset(out: str | Path, *, images: int = 2000, seed: in
                 continue
             city_seed = seed * 1000 + c
             rng = np.random.default_rng(city_seed)
-            world = generate_city(city_seed, CityConfig(blocks_x=4, blocks_y=4))
+            world = generate_city(city_seed, PERCEPTION_CITY)
             graph = LaneGraph(world.map)
             signals = SignalPlan(world.map, seed=city_seed)
             jitter = CameraConfig(camera.width, camera.height, camera.hfov_deg + rng.uniform(-3, 3),
                                   camera.x, camera.z + rng.uniform(-0.15, 0.15),
                                   camera.pitch_down_deg + rng.uniform(-1.5, 1.5), camera.jpeg_quality)
             renderer = Renderer(world, jitter.camera(), seed=city_seed)
+            stretch = 3.0 if light_weight > 0 else 1.0
             drive = simulate_drive(world, seed=city_seed + 1,
-                                   config=DriveConfig(length_m=max(300.0, cnt * 9.0), fps=1.0),
+                                   config=DriveConfig(length_m=max(300.0, cnt * 9.0 * stretch), fps=1.0),
                                    graph=graph, signals=signals)
             traffic = Traffic(graph, drive, seed=city_seed + 2)
-            frames = np.sort(rng.choice(len(drive), size=min(cnt, len(drive)), replace=False))
+            frames = sample_frames(drive, world.map, jitter.camera(), cnt, light_weight, rng)
             for k in frames:
                 look = Appearance.random(rng)
                 frame = renderer.render(drive.poses[k], direct_lanelets=drive.direct[k],
@@ -239,6 +249,25 @@ def simulate_perception_dataset(out: str | Path, *, images: int = 2000, seed: in
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)
         raise
+
+
+def lights_in_view(drive, hd, camera: PinholeCamera, max_range: float = 80.0) -> np.ndarray:
+    """Number (N,) of the map's traffic lights facing the camera inside its view, per frame."""
+    index = MapIndex(hd)
+    return np.array([len(index.visible(T, camera, max_range=max_range).lights)
+                     for T in drive.poses], dtype=int)
+
+
+def sample_frames(drive, hd, camera: PinholeCamera, count: int, light_weight: float,
+                  rng: np.random.Generator) -> np.ndarray:
+    """Sorted frame indices (min(count, N),) drawn without replacement, light-rich frames favoured."""
+    n = len(drive)
+    if light_weight > 0:
+        p = 1.0 + light_weight * lights_in_view(drive, hd, camera)
+        p = p / p.sum()
+    else:
+        p = None
+    return np.sort(rng.choice(n, size=min(count, n), replace=False, p=p))
 
 
 def _bdd_attributes(look) -> dict:

@@ -1,0 +1,253 @@
+"""Post-hoc recalibration of the network's uncertainties, fitted on a validation split.
+
+The evidential heads give uncertainties of the right shape but not always of the right size
+(after training with the KL term the Dirichlet is under-confident; the NIG variances of tiny
+boxes are far from the observed errors). Two monotone maps, fitted on held-back images and
+stored in the checkpoint, fix their size without touching the ranking:
+
+- semantic: evidence e → c·e (α = c·e + 1). c > 1 sharpens the Dirichlet mean, c < 1 flattens
+  it; the arg-max never changes, so the IoU does not either. c minimises the ECE of the split.
+- boxes: total variance σ² → a·(σ²)^b, aleatoric and epistemic parts scaled alike. (a, b)
+  minimise the ENCE of the matched boxes (b = 1 is plain variance scaling).
+
+:func:`collect` gathers a subsample of labelled pixels (evidence, label) and the matched boxes
+(mean, variance, truth) of a split; :func:`fit` does the searches; ``sparseloc recalibrate``
+writes the result into a checkpoint, and ``sparseloc train`` does so after its last epoch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Iterable
+
+import numpy as np
+import torch
+
+from .calibration import ECEAccumulator, ENCEAccumulator, box_iou
+
+#: search grids: log10 of the evidence scale, log10 a and the exponent b of the variance map
+EVIDENCE_LOG10 = np.linspace(-1.5, 1.5, 121)
+VARIANCE_LOG10 = np.linspace(-3.0, 3.0, 61)
+VARIANCE_POWER = np.linspace(0.2, 1.5, 27)
+
+
+@dataclass(frozen=True)
+class Recalibration:
+    """The two maps (identity by default). See the module doc."""
+
+    evidence_scale: float = 1.0
+    variance_scale: float = 1.0
+    variance_power: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("evidence_scale", "variance_scale", "variance_power"):
+            v = float(getattr(self, name))
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"recalibration: {name} must be finite and > 0, got {v}")
+            object.__setattr__(self, name, v)
+
+    @property
+    def is_identity(self) -> bool:
+        return self.evidence_scale == 1.0 and self.variance_scale == 1.0 and self.variance_power == 1.0
+
+    def to_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "Recalibration":
+        return cls(**{k: float(v) for k, v in (d or {}).items()
+                      if k in ("evidence_scale", "variance_scale", "variance_power")})
+
+    def evidence(self, e: torch.Tensor) -> torch.Tensor:
+        """(…,K,H,W) evidence ≥ 0 → scaled evidence."""
+        return e if self.evidence_scale == 1.0 else e * self.evidence_scale
+
+    def variances(self, var_aleatoric: torch.Tensor, var_epistemic: torch.Tensor
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N,4) aleatoric and epistemic variances → the same after the variance map."""
+        if self.variance_scale == 1.0 and self.variance_power == 1.0:
+            return var_aleatoric, var_epistemic
+        total = (var_aleatoric + var_epistemic).clamp(min=1e-12)
+        factor = self.variance_scale * total ** (self.variance_power - 1.0)
+        return var_aleatoric * factor, var_epistemic * factor
+
+
+@dataclass(frozen=True)
+class CalibrationSamples:
+    """What :func:`fit` needs from a split.
+
+    Attributes:
+        evidence: (P,K) evidence of sampled labelled pixels (before any recalibration).
+        labels: (P,) their class.
+        box_error2: (M,) squared error (y − μ)² of each coordinate of the matched boxes (px²).
+        box_var: (M,) its predicted total variance (px²).
+    """
+
+    evidence: np.ndarray
+    labels: np.ndarray
+    box_error2: np.ndarray
+    box_var: np.ndarray
+
+
+def dirichlet_mean(evidence: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    """(P,K) evidence → (P,K) Dirichlet mean probabilities of α = scale·e + 1."""
+    alpha = scale * np.asarray(evidence, dtype=np.float64) + 1.0
+    return alpha / alpha.sum(axis=1, keepdims=True)
+
+
+def ece_of(evidence: np.ndarray, labels: np.ndarray, scale: float, bins: int = 15) -> float:
+    acc = ECEAccumulator(bins)
+    acc.update(dirichlet_mean(evidence, scale), labels)
+    return acc.ece
+
+
+def ence_of(error2: np.ndarray, var: np.ndarray, scale: float, power: float, bins: int = 15) -> float:
+    acc = ENCEAccumulator(bins)
+    v = scale * np.maximum(np.asarray(var, dtype=np.float64), 1e-12) ** power
+    acc.update(np.zeros(len(v)), v, np.sqrt(np.asarray(error2, dtype=np.float64)))
+    return acc.ence
+
+
+def fit_evidence_scale(evidence: np.ndarray, labels: np.ndarray, bins: int = 15) -> tuple[float, float]:
+    """(scale, ECE at that scale): the grid point of :data:`EVIDENCE_LOG10` of least ECE
+    (ties: the one closest to 1)."""
+    if len(labels) == 0:
+        return 1.0, float("nan")
+    scores = np.array([ece_of(evidence, labels, 10.0**g, bins) for g in EVIDENCE_LOG10])
+    best = _argmin_closest_to_zero(scores, EVIDENCE_LOG10)
+    return float(10.0 ** EVIDENCE_LOG10[best]), float(scores[best])
+
+
+def fit_variance_map(error2: np.ndarray, var: np.ndarray, bins: int = 15) -> tuple[float, float, float]:
+    """(a, b, ENCE): the grid point of least ENCE of σ² → a·(σ²)^b (ties: closest to a = b = 1)."""
+    if len(var) == 0:
+        return 1.0, 1.0, float("nan")
+    best = (np.inf, 1.0, 1.0, np.inf)
+    for b in VARIANCE_POWER:
+        for g in VARIANCE_LOG10:
+            e = ence_of(error2, var, 10.0**g, b, bins)
+            dist = abs(g) + abs(b - 1.0)
+            if e < best[0] - 1e-12 or (abs(e - best[0]) <= 1e-12 and dist < best[3]):
+                best = (e, float(10.0**g), float(b), dist)
+    return best[1], best[2], float(best[0])
+
+
+def _argmin_closest_to_zero(scores: np.ndarray, grid: np.ndarray) -> int:
+    m = np.nanmin(scores)
+    cand = np.flatnonzero(scores <= m + 1e-12)
+    return int(cand[np.argmin(np.abs(grid[cand]))])
+
+
+@torch.no_grad()
+def collect(model: torch.nn.Module, batches: Iterable, device: torch.device | str, *,
+            pixels_per_image: int = 4096, seed: int = 0, match_iou: float = 0.5) -> CalibrationSamples:
+    """Stream a split through the network (eval mode, no recalibration applied) and keep a seeded
+    subsample of labelled pixels plus every matched box coordinate (matching as the validation's
+    ENCE: detections by descending score take the free ground truth of highest IoU ≥ ``match_iou``).
+
+    Args:
+        model: an :class:`~sparseloc.perception.model.EvidentialMultiTaskNet` (evidential mode).
+        batches: ``(images (B,3,H,W), targets)`` as :func:`~sparseloc.perception.data.collate` gives.
+    """
+    from .data import IGNORE_INDEX
+
+    rng = np.random.default_rng(seed)
+    device = torch.device(device)
+    was_training = model.training
+    saved = getattr(model, "recalibration", None)
+    model.eval()
+    model.recalibration = Recalibration()
+    ev, lab, err2, var = [], [], [], []
+    try:
+        for images, targets in batches:
+            for res, tgt in zip(model(images.to(device)), targets):
+                if "evidence" not in res:
+                    raise ValueError("recalibration needs an evidential network (the softmax twin has no evidence)")
+                e = res["evidence"].float().cpu().numpy()               # (K,H,W)
+                y = tgt["drivable"].cpu().numpy().reshape(-1)
+                ok = np.flatnonzero(y != IGNORE_INDEX)
+                if len(ok):
+                    pick = rng.choice(ok, size=min(pixels_per_image, len(ok)), replace=False)
+                    ev.append(e.reshape(e.shape[0], -1)[:, pick].T)
+                    lab.append(y[pick])
+                gt = tgt["boxes"].cpu().numpy().reshape(-1, 4).astype(np.float64)
+                boxes = res["boxes"].float().cpu().numpy().astype(np.float64)
+                if len(gt) and len(boxes):
+                    v = (res["var_aleatoric"] + res["var_epistemic"]).float().cpu().numpy().astype(np.float64)
+                    iou = box_iou(boxes, gt)
+                    used = np.zeros(len(gt), dtype=bool)
+                    for j in np.argsort(-res["scores"].float().cpu().numpy(), kind="stable"):
+                        g = int(np.argmax(np.where(used, -1.0, iou[j])))
+                        if iou[j, g] >= match_iou and not used[g]:
+                            used[g] = True
+                            err2.append((gt[g] - boxes[j]) ** 2)
+                            var.append(v[j])
+    finally:
+        model.recalibration = saved if saved is not None else Recalibration()
+        model.train(was_training)
+    k = model.cfg.semantic.num_classes
+    return CalibrationSamples(
+        evidence=np.concatenate(ev) if ev else np.zeros((0, k)),
+        labels=np.concatenate(lab) if lab else np.zeros(0, dtype=np.int64),
+        box_error2=np.concatenate(err2) if err2 else np.zeros(0),
+        box_var=np.concatenate(var) if var else np.zeros(0),
+    )
+
+
+def fit(samples: CalibrationSamples, bins: int = 15) -> tuple[Recalibration, dict[str, float]]:
+    """Fit both maps. Returns the :class:`Recalibration` and a summary (ECE / ENCE on the
+    samples before and after, sample counts)."""
+    c, ece_after = fit_evidence_scale(samples.evidence, samples.labels, bins)
+    a, b, ence_after = fit_variance_map(samples.box_error2, samples.box_var, bins)
+    summary = {
+        "pixels": int(len(samples.labels)),
+        "box_coordinates": int(len(samples.box_var)),
+        "ece_before": ece_of(samples.evidence, samples.labels, 1.0, bins) if len(samples.labels) else float("nan"),
+        "ece_after": ece_after,
+        "ence_before": ence_of(samples.box_error2, samples.box_var, 1.0, 1.0, bins) if len(samples.box_var) else float("nan"),
+        "ence_after": ence_after,
+    }
+    return Recalibration(c, a, b), summary
+
+
+def recalibrate_checkpoint(checkpoint, data_dir, split: str = "val", out=None, *,
+                           max_images: int | None = None, pixels_per_image: int = 4096,
+                           bins: int = 15, seed: int = 0, device: str | None = None,
+                           progress: bool = False) -> tuple[Recalibration, dict]:
+    """Fit the recalibration of ``checkpoint`` on ``split`` of a BDD100K-layout folder and write
+    the checkpoint again (to ``out``, default: in place) with it under ``"recalibration"``.
+
+    Returns (the maps, a summary: the maps, ECE/ENCE on the split before/after, counts).
+    Raises:
+        InputError: bad checkpoint, data folder or split; a softmax (non-evidential) network.
+    """
+    from pathlib import Path
+
+    from torch.utils.data import DataLoader
+    from tqdm import tqdm
+
+    from ..errors import InputError
+    from .data import BddPerceptionDataset, collate
+    from .inference import Perception
+    from .train import _atomic_save, _load_checkpoint_dict
+
+    if not Path(data_dir).is_dir():
+        raise InputError(data_dir, "data folder not found")
+    state = _load_checkpoint_dict(checkpoint)
+    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    net = Perception.from_checkpoint(checkpoint, device=device)
+    if net.cfg.semantic.mode != "evidential":
+        raise InputError(checkpoint, "is a softmax network; only the evidential one is recalibrated")
+    dataset = BddPerceptionDataset(data_dir, split, net.input_hw, augment=False, max_images=max_images)
+    if len(dataset) == 0:
+        raise InputError(dataset.set.image_dir, f"split {split!r} has no usable images (with drivable masks)")
+    loader = DataLoader(dataset, batch_size=net.batch_size, shuffle=False, collate_fn=collate)
+    batches = tqdm(loader, desc=f"recalibration on {split}", unit="batch", disable=not progress)
+    samples = collect(net.model, batches, net.device, pixels_per_image=pixels_per_image, seed=seed)
+    rc, summary = fit(samples, bins)
+    state["recalibration"] = rc.to_dict()
+    state["recalibration_fit"] = {**summary, "data": str(data_dir), "split": split, "images": len(dataset)}
+    dst = Path(out) if out is not None else Path(checkpoint)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    _atomic_save(state, dst)
+    return rc, {**rc.to_dict(), **state["recalibration_fit"], "checkpoint": str(dst)}

@@ -1,0 +1,142 @@
+"""Post-hoc recalibration: the maps, the fits on data of known miscalibration, the checkpoint path."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from sparseloc.cli import main
+from sparseloc.errors import InputError
+from sparseloc.perception.calibration import ECEAccumulator, ENCEAccumulator
+from sparseloc.perception.inference import Perception
+from sparseloc.perception.recalibration import (Recalibration, dirichlet_mean, ece_of, ence_of,
+                                                fit_evidence_scale, fit_variance_map,
+                                                recalibrate_checkpoint)
+from sparseloc.perception.train import train
+
+from test_perception_train import TC, make_set, tiny_cfg
+
+
+def test_maps_and_their_round_trip():
+    rc = Recalibration(2.0, 3.0, 0.5)
+    e = torch.tensor([[0.0, 1.5], [4.0, 2.0]])
+    assert torch.allclose(rc.evidence(e), 2.0 * e)
+    va = torch.tensor([[1.0, 2.0, 3.0, 4.0]])
+    ve = torch.tensor([[3.0, 2.0, 1.0, 12.0]])
+    a2, e2 = rc.variances(va, ve)
+    total = va + ve
+    assert torch.allclose(a2 + e2, 3.0 * total**0.5)          # a·(σ²)^b on the total
+    assert torch.allclose(a2 / e2, va / ve)                    # the split is kept
+    assert Recalibration.from_dict(rc.to_dict()) == rc
+    assert Recalibration.from_dict(None).is_identity
+    with pytest.raises(ValueError, match="evidence_scale"):
+        Recalibration(0.0)
+    with pytest.raises(ValueError, match="variance_power"):
+        Recalibration(1.0, 1.0, float("nan"))
+
+
+def _dirichlet_samples(true_scale: float, n: int = 60000, seed: int = 0):
+    """Evidence whose calibrated probabilities are those of α = true_scale·e + 1: labels drawn
+    from them, so the evidence as given is miscalibrated by exactly that factor."""
+    rng = np.random.default_rng(seed)
+    e = rng.gamma(0.6, 2.0, size=(n, 3))
+    p = dirichlet_mean(e, true_scale)
+    labels = (rng.random(n)[:, None] > np.cumsum(p, axis=1)).sum(axis=1)
+    return e, labels
+
+
+@pytest.mark.parametrize("true_scale", [0.3, 4.0])
+def test_evidence_scale_recovers_a_known_miscalibration(true_scale):
+    e, y = _dirichlet_samples(true_scale)
+    c, ece_after = fit_evidence_scale(e, y)
+    assert abs(np.log(c / true_scale)) < np.log(1.3)
+    before = ece_of(e, y, 1.0)
+    assert ece_after < 0.3 * before and ece_after < 0.01
+    # the ECE of the fit, recomputed independently from its definition
+    p = dirichlet_mean(e, c)
+    conf, correct = p.max(axis=1), (p.argmax(axis=1) == y)
+    b = np.minimum((conf * 15).astype(int), 14)
+    ece = sum(abs(correct[b == j].mean() - conf[b == j].mean()) * (b == j).mean()
+              for j in range(15) if (b == j).any())
+    assert ece_after == pytest.approx(ece, abs=1e-9)
+
+
+def test_variance_map_recovers_a_known_power_law():
+    rng = np.random.default_rng(1)
+    var = rng.uniform(0.5, 50.0, 40000)
+    true = 0.2 * var**0.6                                   # the real error variance
+    err2 = (rng.normal(size=len(var)) * np.sqrt(true)) ** 2
+    a, b, ence_after = fit_variance_map(err2, var)
+    assert b == pytest.approx(0.6, abs=0.1)
+    mid = 10.0
+    assert a * mid**b == pytest.approx(0.2 * mid**0.6, rel=0.25)
+    assert ence_after < 0.25 * ence_of(err2, var, 1.0, 1.0)
+    acc = ENCEAccumulator(15)
+    acc.update(np.zeros(len(var)), a * var**b, np.sqrt(err2))
+    assert acc.ence == pytest.approx(ence_after)
+
+
+def test_fits_of_nothing_are_the_identity():
+    assert fit_evidence_scale(np.zeros((0, 3)), np.zeros(0, int))[0] == 1.0
+    assert fit_variance_map(np.zeros(0), np.zeros(0))[:2] == (1.0, 1.0)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    base = tmp_path_factory.mktemp("recal")
+    data = make_set(base / "bdd")
+    train(data, tiny_cfg(), base / "run", epochs=1, seed=3, progress=False, train_config=TC)
+    return data, base / "run" / "checkpoint.pt", base
+
+
+def test_checkpoint_carries_the_maps_and_every_loader_applies_them(trained):
+    data, ckpt, base = trained
+    img = np.random.default_rng(0).integers(0, 255, (72, 128, 3), dtype=np.uint8)
+    trained_state = torch.load(ckpt, weights_only=True)
+    assert "recalibration" in trained_state                 # train fits it after the last epoch
+    assert trained_state["recalibration_fit"]["split"] == "val"
+    plain = Perception.from_checkpoint(ckpt)
+    plain.model.recalibration = Recalibration()               # the raw network
+    rc, summary = recalibrate_checkpoint(ckpt, data, "val", base / "recal.pt")
+    assert summary["pixels"] > 0
+    assert summary["ece_after"] <= summary["ece_before"] + 1e-12
+    state = torch.load(base / "recal.pt", weights_only=True)
+    assert Recalibration.from_dict(state["recalibration"]) == rc
+    net = Perception.from_checkpoint(base / "recal.pt")
+    assert net.model.recalibration == rc
+    # the same evidence, scaled: α' = c·(α − 1) + 1 at every pixel
+    with torch.no_grad():
+        raw = plain.model(_input(plain, img))[0]
+        got = net.model(_input(net, img))[0]
+    assert torch.allclose(got["evidence"], rc.evidence_scale * raw["evidence"], rtol=1e-4, atol=1e-5)
+    a, b = plain.predict([img])[0], net.predict([img])[0]
+    assert np.array_equal(a.labels, b.labels)               # the arg-max never moves
+    if rc.evidence_scale != 1.0:
+        assert not np.allclose(a.uncertainty, b.uncertainty)
+
+
+def _input(net: Perception, img: np.ndarray) -> torch.Tensor:
+    return torch.stack([x for x, _ in net._prepare([img], None)])
+
+
+def test_recalibrate_command_and_its_errors(trained, tmp_path):
+    data, ckpt, base = trained
+    out = tmp_path / "c.pt"
+    r = CliRunner().invoke(main, ["recalibrate", "--checkpoint", str(ckpt), "--data", str(data),
+                                  "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "ECE" in r.output and out.is_file()
+    r = CliRunner().invoke(main, ["calibration", "--data", str(data), "--checkpoint", str(out), "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output)["ece"] is not None
+    with pytest.raises(InputError, match="data folder not found"):
+        recalibrate_checkpoint(ckpt, tmp_path / "nope")
+    bad = torch.load(ckpt, weights_only=True)
+    bad["recalibration"] = {"evidence_scale": -1.0}
+    torch.save(bad, tmp_path / "bad.pt")
+    with pytest.raises(InputError, match="invalid recalibration"):
+        Perception.from_checkpoint(tmp_path / "bad.pt")
