@@ -157,3 +157,9 @@ def test_bdd_attributes_follow_the_rendered_look():
         seen.add((look.name, a["weather"], a["timeofday"]))
     assert seen == {("day", "clear", "daytime"), ("dusk", "clear", "dawn/dusk"),
                     ("overcast", "overcast", "daytime")}
+
+
+def test_negative_light_weight_is_refused(tmp_path):
+    r = run("simulate", "perception", "--out", tmp_path / "p", "--images", 2, "--light-weight", -1)
+    assert r.exit_code == 2 and "--light-weight" in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "p").exists()

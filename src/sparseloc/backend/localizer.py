@@ -45,7 +45,7 @@ class LocalizerConfig:
     window: int = 10                 # 5, 10 and 20 measured the same on a 2.6 km tuning drive
     costmap: str = "d+"
     costmap_config: CostMapConfig = field(default_factory=CostMapConfig)
-    lane_sigma_px: float = 4.0       # cost (px) of one standard deviation
+    lane_sigma_px: float = 8.0       # cost (px) of one standard deviation (pose graph)
     lane_cauchy_k: float = 3.0       # Cauchy scale, in standard deviations
     max_points: int = 300            # border points per frame (evenly subsampled)
     border_range: float = 45.0       # m
@@ -55,8 +55,11 @@ class LocalizerConfig:
     occlusion_px: float = 6.0        # drop border points that project farther than this from any
                                      # drivable pixel: something (a car) hides the road there, and
                                      # its outline would pull the hidden points onto it
-    effective_points: float = 30.0   # border points are correlated: the frame counts as this many
-                                     # independent ones (each residual weighs sqrt(this / M))
+    effective_points: float = 5.0    # border points are correlated: the frame counts as this many
+                                     # independent ones (each residual weighs sqrt(this / M)).
+                                     # 5 and 8 px (formerly 30 and 4) on tuning drive 11 (1.2 km,
+                                     # 806 frames): network D+ MAE lat 7.3 m -> 1.2 m, oracle
+                                     # 0.016 -> 0.022 m; single images keep 4 px (their stages)
     single_frame_effective_points: float = 10.0   # the same for one image alone (Table I): there
                                      # the prior is the only other information
     light_range: float = 80.0        # m
@@ -281,13 +284,14 @@ def road_distance(perception: PerceptionOutput, scale: float = 0.5) -> tuple[np.
 def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception: PerceptionOutput,
                           T_init, config: LocalizerConfig = LocalizerConfig(),
                           max_iterations: int = 30,
-                          stages: tuple[tuple[float, float], ...] = ((60.0, 8.0), (0.0, 0.0)),
+                          stages: tuple[tuple[float, float], ...] = ((60.0, 8.0), (0.0, 4.0)),
                           prior_sigma: np.ndarray | None = None) -> tuple[np.ndarray, float, int]:
     """Relocalize one image with lane borders only (PAPER Table I): no odometry, no lights.
 
     Coarse to fine: each stage ``(cap px, sigma px)`` (0 = the config's) builds the cost map
     with that cap and optimises from the previous stage's pose; a wide cap first widens the
-    basin of convergence, the config's cap then gives the accuracy. A very weak prior at the
+    basin of convergence, the config's cap then gives the accuracy. The fine stage keeps
+    4 px, the σ single images were tuned with (the pose graph's ``lane_sigma_px`` is wider). A very weak prior at the
     initial pose keeps the unobserved direction (longitudinal on a straight road) from drifting;
     ``prior_sigma`` (6,) [ω rad, v m] replaces it when the start's uncertainty is known.
     Returns (pose (4,4), final cost, number of border points of the last stage).

@@ -53,6 +53,8 @@ COMPONENTS = ("lon", "lat", "z", "yaw", "pitch", "roll")
 TABLE2_ROWS = ("D+", "D", "odometry", "oracle")
 HELDOUT_SEED_OFFSET = 1000   # held-out perception set seed = seed + this (training used seed 0)
 HELDOUT_IMAGES_PER_CITY = 50  # the held-out set comes from many cities
+#: version of the perception-set generator (2: light-rich cities and frames); part of the cache key
+PERCEPTION_SET_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -288,7 +290,7 @@ def reproduce(out: str | Path, config: ReproduceConfig = ReproduceConfig(), prog
     t = time.time()
     held_dir = out / "heldout"
     held_key = {"seed": config.seed + HELDOUT_SEED_OFFSET, "images": config.heldout_images,
-                "per_city": HELDOUT_IMAGES_PER_CITY}
+                "per_city": HELDOUT_IMAGES_PER_CITY, "generator": PERCEPTION_SET_VERSION}
     if not cache.valid("heldout", held_key, held_dir / "sparseloc_sim.json"):
         log(f"[2/6] rendering {config.heldout_images} held-out perception images → {held_dir}")
         cache.drop("heldout")
@@ -303,7 +305,9 @@ def reproduce(out: str | Path, config: ReproduceConfig = ReproduceConfig(), prog
     # 3. network: D+ and D pose graphs, Table I frames
     t = time.time()
     runs = out / "runs"
-    net_key = {"drive": drive_key, "checkpoint": ckpt_key, "trials": config.trials,
+    # the back end's settings are part of what a run depends on (defaults change between versions)
+    backend_key = {c: repr(LocalizerConfig(costmap=c)) for c in ("d+", "d")}
+    net_key = {"drive": drive_key, "checkpoint": ckpt_key, "trials": config.trials, "backend": backend_key,
                "noise": [list(n) for n in config.noise], "version": __version__}
     net_paths = [runs / "D+" / "metrics.json", runs / "D" / "metrics.json", out / "table1.json",
                  out / "table1_trials.csv"]
@@ -339,7 +343,7 @@ def reproduce(out: str | Path, config: ReproduceConfig = ReproduceConfig(), prog
     # 4. oracle and odometry only
     t = time.time()
     for name, stage in (("oracle", "oracle"), ("odometry", "odometry")):
-        key = {"drive": drive_key, "version": __version__}
+        key = {"drive": drive_key, "version": __version__, **({"backend": backend_key} if name == "oracle" else {})}
         if cache.valid(stage, key, runs / name / "metrics.json"):
             continue
         cache.drop(stage)
