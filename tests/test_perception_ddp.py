@@ -21,6 +21,7 @@ from torch.utils.data import DataLoader
 
 from sparseloc.perception.data import BddPerceptionDataset, collate
 from sparseloc.perception.inference import Perception
+from sparseloc.perception.recalibration import Recalibration
 from sparseloc.perception.train import _seed_for, distributed_env, evaluate
 from test_perception_train import make_set, write_tiny_preset
 
@@ -138,6 +139,9 @@ def test_ranks_end_with_identical_weights_that_load_without_ddp(ddp_run):
 def test_distributed_validation_equals_single_process(ddp_run):
     """The merged per-process validation gives the numbers of one process on the saved weights."""
     p = Perception.from_checkpoint(ddp_run["run"] / "checkpoint.pt")
+    # the epoch's validation ran before the recalibration fitted after the last epoch
+    assert "recalibration" in torch.load(ddp_run["run"] / "checkpoint.pt", weights_only=True)
+    p.model.recalibration = Recalibration()
     p.model.to(memory_format=torch.channels_last)  # as in CPU training
     ds = BddPerceptionDataset(ddp_run["data"], "val", p.input_hw)
     single = evaluate(p.model, DataLoader(ds, batch_size=2, collate_fn=collate), torch.device("cpu"))
