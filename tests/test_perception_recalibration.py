@@ -11,14 +11,13 @@ from click.testing import CliRunner
 
 from sparseloc.cli import main
 from sparseloc.errors import InputError
-from sparseloc.perception.calibration import ECEAccumulator, ENCEAccumulator
+from sparseloc.perception.calibration import ENCEAccumulator
 from sparseloc.perception.inference import Perception
 from sparseloc.perception.recalibration import (Recalibration, dirichlet_mean, ece_of, ence_of,
                                                 fit_evidence_scale, fit_variance_map,
                                                 recalibrate_checkpoint)
-from sparseloc.perception.train import train
 
-from test_perception_train import TC, make_set, tiny_cfg
+from test_perception_train import train_tiny
 
 
 def test_maps_and_their_round_trip():
@@ -88,9 +87,7 @@ def test_fits_of_nothing_are_the_identity():
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     base = tmp_path_factory.mktemp("recal")
-    data = make_set(base / "bdd")
-    train(data, tiny_cfg(), base / "run", epochs=1, seed=3, progress=False, train_config=TC)
-    return data, base / "run" / "checkpoint.pt", base
+    return (*train_tiny(base, seed=3), base)
 
 
 def test_checkpoint_carries_the_maps_and_every_loader_applies_them(trained):

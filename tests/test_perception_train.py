@@ -77,6 +77,14 @@ def make_set(root: Path, n_train: int = 4, n_val: int = 2, seed: int = 0) -> Pat
     return root
 
 
+def train_tiny(base: Path, seed: int) -> tuple[Path, Path]:
+    """A tiny set under ``base/bdd`` and one epoch of the tiny network on it in ``base/run``:
+    (data folder, checkpoint)."""
+    data = make_set(base / "bdd")
+    train(data, tiny_cfg(), base / "run", epochs=1, seed=seed, progress=False, train_config=TC)
+    return data, base / "run" / "checkpoint.pt"
+
+
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory) -> Path:
     return make_set(tmp_path_factory.mktemp("bdd"))

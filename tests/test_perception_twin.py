@@ -8,18 +8,15 @@ import torch
 
 from sparseloc.errors import InputError
 from sparseloc.perception.inference import Perception
-from sparseloc.perception.train import train
 from sparseloc.perception.twin import export_checkpoint, train_softmax_twin
 
-from test_perception_train import TC, make_set, tiny_cfg
+from test_perception_train import train_tiny
 
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     base = tmp_path_factory.mktemp("twin")
-    data = make_set(base / "bdd")
-    train(data, tiny_cfg(), base / "run", epochs=1, seed=1, progress=False, train_config=TC)
-    return data, base / "run" / "checkpoint.pt", base
+    return (*train_tiny(base, seed=1), base)
 
 
 def test_twin_shares_everything_but_the_semantic_head(trained):

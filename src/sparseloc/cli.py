@@ -242,7 +242,7 @@ def calibration_cmd(data_dir, split, checkpoint, bins, max_images, as_json, plot
 def recalibrate_cmd(checkpoint, data_dir, split, out, max_images, bins) -> None:
     """Fit the size of the network's uncertainties on held-back images and store it in the checkpoint.
 
-    
+    \b
     semantic  evidence e -> c*e, c minimising the ECE (the arg-max, hence mIoU, is unchanged)
     boxes     variance v -> a*v^b, (a, b) minimising the ENCE of matched boxes
     `sparseloc train` does this on its val split after the last epoch; run it again after

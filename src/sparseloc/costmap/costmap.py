@@ -322,8 +322,7 @@ def costmap_dplus(perception: PerceptionOutput, config: CostMapConfig = CostMapC
     _check_finite("uncertainty", u)
     u = _maxpool(u, size)
 
-    border, _ = uncertainty_borders(u, lane, config.lane_prob_min,
-                                    int(round(config.ridge_width * (size[0] / width + size[1] / height) / 2)))
+    border, _ = uncertainty_borders(u, lane, config.lane_prob_min, int(round(config.ridge_width / unit)))
     if cv2.countNonZero(border) == 0:
         return _constant(width, height, size, unit, config, "d+", config.combine)
     cost = _distance(border, unit, config.cap, config.precise)

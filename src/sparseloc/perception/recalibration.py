@@ -140,16 +140,17 @@ def _argmin_closest_to_zero(scores: np.ndarray, grid: np.ndarray) -> int:
 
 @torch.no_grad()
 def collect(model: torch.nn.Module, batches: Iterable, device: torch.device | str, *,
-            pixels_per_image: int = 4096, seed: int = 0, match_iou: float = 0.5) -> CalibrationSamples:
+            pixels_per_image: int = 4096, seed: int = 0) -> CalibrationSamples:
     """Stream a split through the network (eval mode, no recalibration applied) and keep a seeded
-    subsample of labelled pixels plus every matched box coordinate (matching as the validation's
-    ENCE: detections by descending score take the free ground truth of highest IoU ≥ ``match_iou``).
+    subsample of labelled pixels plus every box coordinate the validation's ENCE would see
+    (:func:`~sparseloc.perception.validation.ence_matches`).
 
     Args:
         model: an :class:`~sparseloc.perception.model.EvidentialMultiTaskNet` (evidential mode).
         batches: ``(images (B,3,H,W), targets)`` as :func:`~sparseloc.perception.data.collate` gives.
     """
     from .data import IGNORE_INDEX
+    from .validation import ence_matches
 
     rng = np.random.default_rng(seed)
     device = torch.device(device)
@@ -175,13 +176,9 @@ def collect(model: torch.nn.Module, batches: Iterable, device: torch.device | st
                 if len(gt) and len(boxes):
                     v = (res["var_aleatoric"] + res["var_epistemic"]).float().cpu().numpy().astype(np.float64)
                     iou = box_iou(boxes, gt)
-                    used = np.zeros(len(gt), dtype=bool)
-                    for j in np.argsort(-res["scores"].float().cpu().numpy(), kind="stable"):
-                        g = int(np.argmax(np.where(used, -1.0, iou[j])))
-                        if iou[j, g] >= match_iou and not used[g]:
-                            used[g] = True
-                            err2.append((gt[g] - boxes[j]) ** 2)
-                            var.append(v[j])
+                    for j, g in ence_matches(res["scores"].float().cpu().numpy(), iou):
+                        err2.append((gt[g] - boxes[j]) ** 2)
+                        var.append(v[j])
     finally:
         model.recalibration = saved if saved is not None else Recalibration()
         model.train(was_training)

@@ -163,6 +163,25 @@ def _nums(a: np.ndarray) -> list[float | None]:
     return [_num(v) for v in np.asarray(a, dtype=np.float64).reshape(-1)]
 
 
+def ence_matches(scores: np.ndarray, iou: np.ndarray, min_iou: float = MATCH_IOU) -> list[tuple[int, int]]:
+    """The (detection, ground truth) pairs whose boxes enter the ENCE: detections by descending
+    score (ties in order) take the not yet taken ground truth of highest IoU, if ≥ ``min_iou``.
+
+    Args:
+        scores: (N,) detection scores. iou: (N,M) IoU of detections with ground-truth boxes.
+    """
+    pairs: list[tuple[int, int]] = []
+    if iou.size == 0:
+        return pairs
+    used = np.zeros(iou.shape[1], dtype=bool)
+    for j in np.argsort(-np.asarray(scores), kind="stable"):
+        g = int(np.argmax(np.where(used, -1.0, iou[j])))
+        if iou[j, g] >= min_iou and not used[g]:
+            used[g] = True
+            pairs.append((int(j), g))
+    return pairs
+
+
 @dataclass
 class ValidationAccumulator:
     """Streaming state of the validation metrics (see module doc).
@@ -211,19 +230,13 @@ class ValidationAccumulator:
         # AP (VOC): best ground truth by IoU; a TP if it reaches MATCH_IOU and is still free
         tp = np.zeros(len(det))
         voc_used = np.zeros(len(gt), dtype=bool)
-        # ENCE: the best ground truth among those not yet taken
-        ence_used = np.zeros(len(gt), dtype=bool)
-        for j in order:
-            if not len(gt):
-                break
+        for j in order if len(gt) else ():
             g = int(np.argmax(iou[j]))
             if iou[j, g] >= MATCH_IOU and not voc_used[g]:
                 voc_used[g] = True
                 tp[j] = 1.0
-            g = int(np.argmax(np.where(ence_used, -1.0, iou[j])))
-            if iou[j, g] >= MATCH_IOU and not ence_used[g]:
-                ence_used[g] = True
-                self.ence.update(det.boxes[j], det.variance[j], gt[g])
+        for j, g in ence_matches(scores, iou):
+            self.ence.update(det.boxes[j], det.variance[j], gt[g])
         ident = self.images if image_id is None else int(image_id)
         self._scores.append(scores.astype(np.float64))
         self._tp.append(tp)

@@ -178,8 +178,9 @@ def simulate_perception_dataset(out: str | Path, *, images: int = 2000, seed: in
 
     ``val_fraction=1`` makes a test set: every image in ``val`` (no train split).
     ``light_weight``: frames are drawn from a drive three times longer than needed, each with
-    probability ∝ ``1 + light_weight · (traffic lights in view within 80 m)`` (0 = uniform), so
-    that the set holds more lights than driving alone shows (they are few and small).
+    probability ∝ ``1 + light_weight · (traffic lights in view within the label range)``
+    (0 = uniform), so that the set holds more lights than driving alone shows (they are few
+    and small).
     """
     from .bdd_writer import Bdd100kWriter
     from .render import Appearance, Renderer, encode_jpeg
@@ -251,8 +252,12 @@ def simulate_perception_dataset(out: str | Path, *, images: int = 2000, seed: in
         raise
 
 
-def lights_in_view(drive, hd, camera: PinholeCamera, max_range: float = 80.0) -> np.ndarray:
-    """Number (N,) of the map's traffic lights facing the camera inside its view, per frame."""
+def lights_in_view(drive, hd, camera: PinholeCamera, max_range: float | None = None) -> np.ndarray:
+    """Number (N,) of the map's traffic lights facing the camera inside its view, per frame,
+    within ``max_range`` m (default: the renderer's label range, ``render.LIGHT_RANGE``)."""
+    from .render import LIGHT_RANGE
+
+    max_range = LIGHT_RANGE if max_range is None else max_range
     index = MapIndex(hd)
     return np.array([len(index.visible(T, camera, max_range=max_range).lights)
                      for T in drive.poses], dtype=int)
