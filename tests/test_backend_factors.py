@@ -112,3 +112,33 @@ def test_scaled_odometry_jacobians_match_finite_differences():
         # the exact measurement gives zero error at the true scale
         B0 = A.compose(gtsam.Pose3(gtsam.Rot3(delta[:3, :3]), 1.02 * delta[:3, 3]))
         np.testing.assert_allclose(scaled_odometry_error(A, B0, 1.02, delta)[0], 0, atol=1e-9)
+
+
+def test_ground_error_is_height_and_tilt_and_its_jacobian_matches_finite_differences():
+    from sparseloc.backend.factors import ground_error, ground_factor
+
+    # a road sloping 4 % up along x with a 1 % cross slope: z = 0.04 x + 0.01 y + 2
+    n = np.array([-0.04, -0.01, 1.0]) / np.linalg.norm([-0.04, -0.01, 1.0])
+    d = -n @ np.array([0.0, 0.0, 2.0])
+    # a vehicle 0.1 m above it, pitched 1° nose-down and rolled 0.5° against the road
+    x, y = 5.0, -3.0
+    T = pose(x, y, 0.04 * x + 0.01 * y + 2.0 + 0.1 / n[2], yaw=0.0,
+             pitch=-np.arctan(0.04) + np.radians(1.0), roll=np.arctan(0.01) + np.radians(0.5))
+    e, J = ground_error(T, n, d, jacobian=True)
+    assert e[2] == pytest.approx(0.1, abs=1e-9)                       # height along the normal
+    assert abs(e[0]) == pytest.approx(np.sin(np.radians(1.0)), rel=0.05)
+    assert abs(e[1]) == pytest.approx(np.sin(np.radians(0.5)), rel=0.05)
+    level = pose(x, y, 0.04 * x + 0.01 * y + 2.0, yaw=0.0, pitch=-np.arctan(0.04), roll=0.0)
+    assert abs(ground_error(level, n, d)[0][0]) < 1e-3                 # pitch follows the slope
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        X0 = pose(*rng.normal(size=3) * 5, yaw=rng.uniform(-3, 3), pitch=rng.normal() * 0.05,
+                  roll=rng.normal() * 0.05)
+        e, J = ground_error(X0, n, d, jacobian=True)
+        F = fd_jacobian(lambda X: ground_error(X, n, d)[0], X0)
+        np.testing.assert_allclose(J, F, atol=1e-7)
+    f = ground_factor(1, n, d, np.array([0.01, 0.02, 0.05]))
+    v = gtsam.Values()
+    v.insert(1, T)
+    e, _ = ground_error(T, n, d)
+    assert f.error(v) == pytest.approx(0.5 * np.sum((e / [0.01, 0.02, 0.05]) ** 2))

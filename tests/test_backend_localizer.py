@@ -188,3 +188,15 @@ def test_dead_reckoning_composes_the_measured_steps(drive):
     # odometry alone drifts: worse than the oracle-driven pose graph is tested above; here it
     # must at least not be the ground truth
     assert res.metrics["mae"]["lon"] > 0.0
+
+
+def test_the_road_surface_factor_holds_height_and_tilt_to_the_map(drive):
+    seq, hd, index = drive
+    off = localize_sequence(seq, hd, None, dataclasses.replace(CFG, ground_sigma=None), progress=False)
+    on = localize_sequence(seq, hd, None, CFG, progress=False)
+    # odometry alone drifts in height; the map's road plane does not
+    assert on.metrics["mae"]["z"] < 0.05
+    assert on.metrics["mae"]["z"] < 0.3 * off.metrics["mae"]["z"]
+    assert on.metrics["mae"]["pitch"] < off.metrics["mae"]["pitch"]
+    with pytest.raises(ValueError, match="ground_sigma"):
+        LocalizerConfig(ground_sigma=(0.01, 0.0, 0.05))

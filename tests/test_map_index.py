@@ -63,3 +63,30 @@ def test_empty_query_is_well_formed(fixture_map):
     vis = index.visible(pose(5000, 5000, 0), PinholeCamera.from_fov(640, 360, 70.0), 50.0)
     assert vis.points.shape == (0, 3) and vis.uv.shape == (0, 2) and vis.border.shape == (0,)
     assert vis.lights == () and vis.light_uv.shape == (0, 2)
+
+
+def test_ground_plane_recovers_a_tilted_road_and_refuses_a_single_line():
+    from sparseloc.maps.model import GeoOrigin, HdMap, Lanelet, LineString
+
+    rng = np.random.default_rng(2)
+
+    def border(y0):
+        x = np.linspace(-30, 30, 61)
+        y = y0 + 0.01 * x
+        return np.column_stack([x, y, 0.05 * x - 0.02 * y + 1.0])
+
+    def road(*offsets):
+        lines = {i + 1: LineString(i + 1, border(y0), "line_thin", "solid") for i, y0 in enumerate(offsets)}
+        if len(lines) == 1:
+            lines[2] = LineString(2, border(3.5), "virtual")   # an invisible bound: not a border
+        return MapIndex(HdMap(GeoOrigin(49.0, 8.4), lines, {10: Lanelet(10, left=2, right=1)}))
+
+    index = road(-1.75, 1.75)
+    n, d = index.ground_plane(np.array([3.0, 0.5]), radius=10.0)
+    expected = np.array([-0.05, 0.02, 1.0]) / np.linalg.norm([-0.05, 0.02, 1.0])
+    np.testing.assert_allclose(n, expected, atol=1e-9)
+    for p in index.points[rng.choice(len(index.points), 10)]:
+        assert n @ p + d == pytest.approx(0.0, abs=1e-9)
+    single = road(0.0)
+    assert single.ground_plane(np.array([0.0, 0.0]), radius=10.0) is None     # cross slope open
+    assert index.ground_plane(np.array([500.0, 0.0]), radius=10.0) is None    # nothing near

@@ -9,6 +9,9 @@
 * Traffic lights: pixel error between an associated detection centre and the reprojected map
   light, whitened by the detection's predicted centre variance, under GTSAM's Cauchy kernel.
 * Odometry: GTSAM's ``BetweenFactorPose3``.
+* Road surface (beyond the paper): the vehicle origin (rear axle, on the ground) lies on the road
+  plane fitted to the nearby map borders, and the body is level with it up to its pitch and roll
+  on the suspension.
 """
 
 from __future__ import annotations
@@ -104,6 +107,43 @@ def light_factor(key: int, center_world: np.ndarray, detection_uv: np.ndarray, c
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         T = values.atPose3(this.keys()[0])
         e, J = light_error(T, c, z, camera, jacobian=jacobians is not None)
+        if jacobians is not None:
+            jacobians[0] = J
+        return e
+
+    return gtsam.CustomFactor(model, [key], error)
+
+
+def ground_error(T_world_vehicle: gtsam.Pose3, normal: np.ndarray, offset: float, jacobian: bool = False):
+    """Deviation (3,) of the vehicle from the road plane ``n·p + d = 0`` and its Jacobian (3,6)
+    (right perturbations [ω, v]).
+
+    Error ``[a_x, a_y, h]``: ``a = R⁻¹ n``, the plane normal in the vehicle frame, whose x and y
+    components are the sines of the body's pitch and (minus) roll relative to the road, and
+    ``h = n·t + d``, the height (m) of the vehicle origin above the plane.
+    """
+    R = T_world_vehicle.rotation().matrix()
+    t = T_world_vehicle.translation()
+    n = np.asarray(normal, dtype=float)
+    a = R.T @ n
+    e = np.array([a[0], a[1], n @ t + offset])
+    if not jacobian:
+        return e, None
+    J = np.zeros((3, 6))
+    # R' = R Exp(ω): a' = a + a × ω;  t' = t + R v
+    J[:2, :3] = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]]])
+    J[2, 3:] = n @ R
+    return e, J
+
+
+def ground_factor(key: int, normal: np.ndarray, offset: float, sigma: np.ndarray) -> gtsam.CustomFactor:
+    """Road-surface factor on pose ``key``; ``sigma`` (3,) = [pitch rad, roll rad, height m]."""
+    n = np.asarray(normal, dtype=float).copy()
+    d = float(offset)
+    model = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, dtype=float))
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        e, J = ground_error(values.atPose3(this.keys()[0]), n, d, jacobian=jacobians is not None)
         if jacobians is not None:
             jacobians[0] = J
         return e

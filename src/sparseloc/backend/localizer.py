@@ -1,8 +1,9 @@
 """Streaming localizer: a sliding-window pose graph over the last N frames (PAPER §5).
 
 Each frame adds its pose, the odometry ``BetweenFactorPose3`` from the previous pose, one
-lane-border factor (cost map at the projections of the visible map border points) and one factor
-per associated traffic light; GTSAM's incremental fixed-lag smoother keeps the last N poses and
+lane-border factor (cost map at the projections of the visible map border points), one factor
+per associated traffic light and (beyond the paper; ``ground_sigma=None`` turns it off) one
+road-surface factor holding the body on the plane of the nearby map borders; GTSAM's incremental fixed-lag smoother keeps the last N poses and
 marginalises older ones. The newest pose comes out with its 6×6 marginal covariance.
 """
 
@@ -20,6 +21,7 @@ from ..maps import HdMap, MapIndex
 from ..matching import LightMatcher, MatcherConfig
 from ..perception import PerceptionOutput
 from .factors import (
+    ground_factor,
     lane_border_error,
     lane_border_factor,
     light_factor,
@@ -72,12 +74,22 @@ class LocalizerConfig:
     estimate_scale: bool = True      # estimate the wheel-odometry scale (tyre radius) online
     scale_prior_sigma: float = 0.03  # prior on that scale around 1
     missing_odometry_sigma: tuple[float, ...] = (0.05, 0.05, 0.3, 5.0, 2.0, 0.5)
+    ground_sigma: tuple[float, float, float] | None = (np.radians(0.6), np.radians(0.6), 0.05)
+                                     # road-surface factor (beyond the paper): [pitch rad, roll rad,
+                                     # height m] of the body relative to the road plane of the map
+                                     # borders within ground_radius; None = off. The simulator's body
+                                     # pitch/roll on the suspension has 0.4° std (drive 11); 5 cm
+                                     # allows for heave and map survey error
+    ground_radius: float = 12.0      # m
 
     def __post_init__(self) -> None:
         if self.window < 2:
             raise ValueError(f"window must hold at least 2 poses, got {self.window}")
         if self.costmap not in ("d", "d+"):
             raise ValueError(f"unknown cost map {self.costmap!r}; choose 'd' or 'd+'")
+        if self.ground_sigma is not None and (len(self.ground_sigma) != 3
+                                              or not all(float(s) > 0 for s in self.ground_sigma)):
+            raise ValueError(f"ground_sigma must be 3 positive numbers or None, got {self.ground_sigma}")
 
 
 @dataclass(frozen=True)
@@ -204,6 +216,11 @@ class Localizer:
         stamps.insert((X(k), float(k)))
         if cfg.estimate_scale:
             stamps.insert((S, float(k)))   # the scale stays in the window
+
+        if cfg.ground_sigma is not None:
+            plane = self.index.ground_plane(guess.translation()[:2], cfg.ground_radius)
+            if plane is not None:
+                graph.add(ground_factor(X(k), plane[0], plane[1], np.asarray(cfg.ground_sigma, dtype=float)))
 
         n_pts, n_lights, lane_f, light_fs = 0, 0, None, []
         if perception is not None:

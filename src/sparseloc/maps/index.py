@@ -88,6 +88,27 @@ class MapIndex:
         return np.asarray(self._tree.query_ball_point(np.asarray(xy)[:2], radius,
                                                       return_sorted=False), dtype=np.int64)
 
+    def ground_plane(self, xy: np.ndarray, radius: float = 10.0,
+                     min_spread: float = 0.5) -> tuple[np.ndarray, float] | None:
+        """The road plane ``n·p + d = 0`` around ``xy`` (2,): least-squares ``z = a·x + b·y + c``
+        through the border points within ``radius`` (horizontal); ``n`` (3,) unit, pointing up.
+
+        None when fewer than 3 points are near, or they do not span an area (standard deviation
+        along their narrower horizontal axis below ``min_spread`` m: a single border line leaves
+        the cross slope open).
+        """
+        idx = self.near(xy, radius)
+        if len(idx) < 3:
+            return None
+        P = self.points[idx]
+        c = P.mean(axis=0)
+        q = P[:, :2] - c[:2]
+        if np.sqrt(max(np.linalg.eigvalsh(q.T @ q / len(q))[0], 0.0)) < min_spread:
+            return None
+        (a, b), *_ = np.linalg.lstsq(q, P[:, 2] - c[2], rcond=None)
+        n = np.array([-a, -b, 1.0]) / np.sqrt(a * a + b * b + 1.0)
+        return n, float(-n @ c)
+
     def visible(self, T_world_vehicle, camera: PinholeCamera, max_range: float = 50.0,
                 margin: float = 0.0) -> VisibleMap:
         """Lane-border points and traffic lights inside the camera frustum within range.
