@@ -129,6 +129,15 @@ def test_localize_cli_metrics_agree_with_evo(drive, tmp_path):
     # the rotation angle bounds each Euler component of small errors
     assert rot.get_statistic(metrics.StatisticsType.max) >= max(m["mae"]["yaw"], m["mae"]["pitch"]) - 1e-9
     assert (out / "errors.png").stat().st_size > 10_000
+    # --no-ground drops the road-surface factor: the same run as the API without it
+    r = CliRunner().invoke(main, ["localize", "--sequence", str(seq.root), "--oracle", "--no-ground",
+                                  "--out", str(tmp_path / "loc2")])
+    assert r.exit_code == 0, r.output
+    m2 = json.loads((tmp_path / "loc2" / "metrics.json").read_text())
+    api = localize_sequence(seq, hd, OraclePerception(seq, index), LocalizerConfig(ground_sigma=None),
+                            progress=False)
+    assert m2["mae"]["z"] == pytest.approx(api.metrics["mae"]["z"], rel=1e-6)
+    assert m2["mae"]["z"] != pytest.approx(m["mae"]["z"], rel=1e-3)
 
 
 def test_localize_cli_bad_inputs(drive, tmp_path):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 
@@ -73,9 +74,12 @@ def map_info(map_path: str, as_json: bool, origin) -> None:
               help="Lane-border cost map: d+ (from the uncertainty) or d (arg-max borders, Pauls et al.).")
 @click.option("--window", default=10, show_default=True, help="Poses in the sliding window.")
 @click.option("--no-lights", is_flag=True, help="Do not use traffic lights.")
+@click.option("--no-ground", is_flag=True,
+              help="Do not hold the body on the road plane of the map (use when the vehicle frame's "
+                   "origin is not on the ground, or the map's heights are not surveyed).")
 @click.option("--seed", default=0, show_default=True, help="Seed of the oracle's errors and of the prior's noise.")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder for the results.")
-def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lights, seed, out) -> None:
+def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lights, no_ground, seed, out) -> None:
     """Localize a drive in a sparse HD map: the main job.
 
     \b
@@ -108,6 +112,8 @@ def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lig
     hd = read_lanelet2(mp, seq.map_origin if map_path is None else None)
     index = MapIndex(hd)
     cfg = LocalizerConfig(window=window, costmap=costmap.lower(), use_lights=not no_lights)
+    if no_ground:
+        cfg = dataclasses.replace(cfg, ground_sigma=None)
     perception = (OraclePerception(seq, index, seed=seed) if oracle
                   else NetworkPerception(checkpoint, camera_hw=(seq.camera.height, seq.camera.width)))
     res = localize_sequence(seq, hd, perception, cfg, seed=seed, index=index)
