@@ -27,7 +27,7 @@ from ..datasets.bdd100k import _decode
 from ..errors import InputError
 from .config import PerceptionConfig
 from .data import resize_image, to_tensor
-from .model import EvidentialMultiTaskNet
+from .model import EvidentialMultiTaskNet, semantic_maps
 from .output import Detections, PerceptionOutput
 from .recalibration import Recalibration
 from .train import CHECKPOINT_NAME, _load_checkpoint_dict, config_from_dict
@@ -72,7 +72,12 @@ class Perception:
             hint = (f"; did you mean {path / CHECKPOINT_NAME}?" if (path / CHECKPOINT_NAME).is_file()
                     else "")
             raise InputError(path, f"is a folder, not a checkpoint file{hint}")
-        state = _load_checkpoint_dict(path, map_location="cpu")
+        return cls.from_state(_load_checkpoint_dict(path, map_location="cpu"), path, device, batch_size)
+
+    @classmethod
+    def from_state(cls, state: dict, path: str | Path, device: str | torch.device = "cpu",
+                   batch_size: int = 4) -> "Perception":
+        """The same from a checkpoint already read (``path`` names it in errors)."""
         try:
             cfg = config_from_dict(state["config"])
         except (TypeError, ValueError, KeyError, AttributeError, InputError) as e:
@@ -206,15 +211,8 @@ class Perception:
         return outputs
 
     def _to_output(self, res: dict[str, Tensor], h: int, w: int, H: int, W: int) -> PerceptionOutput:
-        if "evidence" in res:
-            alpha = res["evidence"].float() + 1.0
-            s = alpha.sum(dim=0, keepdim=True)
-            probs = alpha / s
-            unc = alpha.shape[0] / s
-        else:
-            probs = torch.softmax(res["logits"].float(), dim=0)
-            unc = 1.0 - probs.max(dim=0, keepdim=True).values
-        maps = torch.cat([probs, unc], dim=0)[None]
+        probs, unc = semantic_maps(res)
+        maps = torch.cat([probs, unc[None]], dim=0)[None]
         if (h, w) != (H, W):
             maps = F.interpolate(maps, size=(h, w), mode="bilinear", align_corners=False)
         maps = maps[0].cpu()

@@ -173,8 +173,8 @@ class EvidentialMultiTaskNet(nn.Module):
         return out
 
 
-def to_perception_output(result: dict[str, Tensor]) -> PerceptionOutput:
-    """One eval result → :class:`PerceptionOutput`.
+def semantic_maps(result: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+    """Probabilities (K,H,W) and uncertainty (H,W) of one eval result.
 
     ``evidence``: probs = α/S, uncertainty = K/S (α = e + 1). ``logits`` (softmax twin): probs =
     softmax, uncertainty = 1 − max probability (the twin has no Dirichlet strength).
@@ -182,11 +182,14 @@ def to_perception_output(result: dict[str, Tensor]) -> PerceptionOutput:
     if "evidence" in result:
         alpha = result["evidence"].detach().float() + 1.0
         strength = alpha.sum(dim=0)
-        probs = alpha / strength
-        uncertainty = alpha.shape[0] / strength
-    else:
-        probs = torch.softmax(result["logits"].detach().float(), dim=0)
-        uncertainty = 1.0 - probs.max(dim=0).values
+        return alpha / strength, alpha.shape[0] / strength
+    probs = torch.softmax(result["logits"].detach().float(), dim=0)
+    return probs, 1.0 - probs.max(dim=0).values
+
+
+def to_perception_output(result: dict[str, Tensor]) -> PerceptionOutput:
+    """One eval result → :class:`PerceptionOutput` (maps from :func:`semantic_maps`)."""
+    probs, uncertainty = semantic_maps(result)
     det = Detections(
         boxes=result["boxes"].detach().cpu().numpy().astype(np.float64),
         var_aleatoric=result["var_aleatoric"].detach().cpu().numpy().astype(np.float64),

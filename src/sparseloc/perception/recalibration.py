@@ -232,7 +232,7 @@ def recalibrate_checkpoint(checkpoint, data_dir, split: str = "val", out=None, *
         raise InputError(data_dir, "data folder not found")
     state = _load_checkpoint_dict(checkpoint)
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-    net = Perception.from_checkpoint(checkpoint, device=device)
+    net = Perception.from_state(state, checkpoint, device=device)
     if net.cfg.semantic.mode != "evidential":
         raise InputError(checkpoint, "is a softmax network; only the evidential one is recalibrated")
     dataset = BddPerceptionDataset(data_dir, split, net.input_hw, augment=False, max_images=max_images)
