@@ -12,9 +12,9 @@ import torchvision
 from torchvision.models.detection._utils import BoxCoder
 
 from sparseloc.errors import InputError
-from sparseloc.perception.config import CONFIG_DIR, load_config, override
+from sparseloc.perception.config import CONFIG_DIR, load_config, override, validate
 from sparseloc.perception.heads import nig_pixel_variances
-from sparseloc.perception.losses import nig_nll
+from sparseloc.perception.losses import evidential_classification_loss, nig_nll
 from sparseloc.perception.model import EvidentialMultiTaskNet, to_perception_output
 
 from conftest import tiny_network
@@ -227,3 +227,38 @@ def test_pixel_variances_are_first_order_propagation():
         expected = (jac**2) @ sigma2
         assert torch.allclose(var_a[i], expected)
         assert torch.allclose(var_e[i], (jac**2) @ (sigma2 / nu[i]))
+
+
+def test_evidence_relu_revives_only_upward_and_keeps_the_relu_forward():
+    from sparseloc.perception.heads import evidence_relu
+
+    x = torch.tensor([-2.0, -1.0, 0.5, 1.0, -0.5, 2.0, 0.0], requires_grad=True)
+    up = torch.tensor([-1.0, 1.0, -1.0, 1.0, -3.0, 2.0, -2.0])   # dL/dy
+    y = evidence_relu(x, 0.5)
+    torch.testing.assert_close(y.detach(), torch.relu(x.detach()))
+    y.backward(up)
+    # above 0 the ReLU's gradient; below, half of it where descent raises x (dL/dy < 0), else 0
+    torch.testing.assert_close(x.grad, torch.tensor([-0.5, 0.0, -1.0, 1.0, -1.5, 2.0, -1.0]))
+    x.grad = None
+    evidence_relu(x, 0.0).backward(up)                               # slope 0: the plain ReLU
+    torch.testing.assert_close(x.grad, up * (x.detach() > 0))
+
+
+def test_revive_slope_changes_training_gradients_only():
+    images, targets = make_batch(3)
+    a, b = build(4, **{"semantic.revive_slope": 0.0}), build(4, **{"semantic.revive_slope": 1.0})
+    a.eval(), b.eval()
+    with torch.no_grad():
+        ea, eb = a(images)[0]["evidence"], b(images)[0]["evidence"]
+    torch.testing.assert_close(ea, eb)                   # same weights, same (ReLU) outputs
+    grads = []
+    for m in (a, b):
+        m.train()
+        _, evidence = m.forward_train(images, targets)
+        m.zero_grad()
+        drivable = torch.stack([t["drivable"] for t in targets])
+        evidential_classification_loss(evidence, drivable, 1.0)[0].backward()
+        grads.append(m.semantic_head.classifier.weight.grad.clone())
+    assert not torch.allclose(grads[0], grads[1])
+    with pytest.raises(ValueError, match="revive_slope"):
+        validate(tiny_cfg(**{"semantic.revive_slope": 2.0}))

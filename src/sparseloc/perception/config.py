@@ -67,6 +67,8 @@ class SemanticConfig:
     num_classes: int = 3
     channels: int = 64  # per-level conv block width
     convs_per_level: int = 1
+    revive_slope: float = 0.5  # training only: gradient slope below the evidence ReLU where it
+                               # would raise the output (see heads.evidence_relu); 0 = plain ReLU
 
 
 @dataclass(frozen=True)
@@ -138,6 +140,8 @@ def validate(cfg: PerceptionConfig) -> None:
         raise ValueError(f"perception config: input size {cfg.input.height}x{cfg.input.width} < 32")
     if not cfg.backbone.name.startswith("efficientnet_b"):
         raise ValueError(f"perception config: backbone {cfg.backbone.name!r} is not efficientnet_b0..b7")
+    if not 0.0 <= cfg.semantic.revive_slope <= 1.0:
+        raise ValueError(f"perception config: semantic.revive_slope must be in [0, 1], got {cfg.semantic.revive_slope}")
     if cfg.semantic.mode not in SEMANTIC_MODES:
         raise ValueError(f"perception config: semantic.mode {cfg.semantic.mode!r} not in {SEMANTIC_MODES}")
     if len(cfg.rpn.anchor_sizes) != 4:

@@ -6,6 +6,13 @@ stride-4 level's size → concatenation → 3×3 conv block → 1×1 classifier 
 the input size → ReLU (``evidential``: evidence e ≥ 0, Dirichlet α = e + 1) or nothing
 (``softmax``: logits for the cross-entropy twin).
 
+The ReLU's zero gradient below 0 leaves a pixel whose true class has no evidence with no way up
+through the loss (the sum-of-squares loss wants more evidence there, but gets no gradient): in
+the network trained with the plain ReLU, 92.5 % of the wrongly labelled val pixels had exactly
+zero evidence for their true class. In training, :func:`evidence_relu` passes ``revive_slope``
+times the gradient below 0 where descent would raise the output (never where it would push it
+further down); its forward is the ReLU itself, so the network's outputs are the paper's.
+
 Box head: torchvision ``RoIHeads`` with a box predictor that outputs, per RoI, the class logits
 (background, traffic light) and a class-agnostic Normal-Inverse-Gamma NIG(γ, υ, α, β) for each of
 the four *encoded* box coordinates (dx, dy, dw, dh of ``BoxCoder``, weights (10, 10, 5, 5)).
@@ -36,6 +43,29 @@ from .losses import evidential_regression_loss
 EPS = 1e-6
 
 
+class _ReviveReLU(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: Tensor, slope: float) -> Tensor:  # type: ignore[override]
+        ctx.save_for_backward(x)
+        ctx.slope = slope
+        return x.clamp(min=0)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):  # type: ignore[override]
+        (x,) = ctx.saved_tensors
+        below = x <= 0
+        g = torch.where(below, torch.where(grad < 0, grad * ctx.slope, torch.zeros_like(grad)), grad)
+        return g, None
+
+
+def evidence_relu(x: Tensor, revive_slope: float = 0.0) -> Tensor:
+    """ReLU; with ``revive_slope`` > 0 its gradient below 0 is ``revive_slope`` × the incoming
+    gradient where that gradient is negative (descent raises x), else 0. Shapes: any."""
+    if revive_slope <= 0 or not torch.is_grad_enabled():
+        return F.relu(x)
+    return _ReviveReLU.apply(x, float(revive_slope))
+
+
 class SemanticHead(nn.Module):
     """Drivable-area head.
 
@@ -46,6 +76,7 @@ class SemanticHead(nn.Module):
         num_classes: K.
         mode: ``"evidential"`` (ReLU output) or ``"softmax"`` (logits).
         convs_per_level: 3×3 conv blocks per level.
+        revive_slope: see :func:`evidence_relu` (training mode only).
     """
 
     def __init__(
@@ -56,11 +87,13 @@ class SemanticHead(nn.Module):
         num_classes: int,
         mode: str = "evidential",
         convs_per_level: int = 1,
+        revive_slope: float = 0.0,
     ):
         super().__init__()
         if mode not in ("evidential", "softmax"):
             raise ValueError(f"semantic head: unknown mode {mode!r}")
         self.mode = mode
+        self.revive_slope = float(revive_slope)
 
         def block(cin: int, cout: int) -> nn.Sequential:
             return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
@@ -87,7 +120,9 @@ class SemanticHead(nn.Module):
             ups.append(y)
         out = self.classifier(self.fuse(torch.cat(ups, dim=1)))
         out = F.interpolate(out, size=image_size, mode="bilinear", align_corners=False)
-        return F.relu(out) if self.mode == "evidential" else out
+        if self.mode != "evidential":
+            return out
+        return evidence_relu(out, self.revive_slope if self.training else 0.0)
 
 
 class NIGBoxPredictor(nn.Module):

@@ -72,7 +72,7 @@ class EvidentialMultiTaskNet(nn.Module):
         c = self.backbone.out_channels
         self.semantic_head = SemanticHead(
             c, len(LEVEL_NAMES), cfg.semantic.channels, cfg.semantic.num_classes,
-            cfg.semantic.mode, cfg.semantic.convs_per_level,
+            cfg.semantic.mode, cfg.semantic.convs_per_level, cfg.semantic.revive_slope,
         )
 
         r = cfg.rpn
