@@ -57,11 +57,13 @@ class LocalizerConfig:
     occlusion_px: float = 6.0        # drop border points that project farther than this from any
                                      # drivable pixel: something (a car) hides the road there, and
                                      # its outline would pull the hidden points onto it
-    effective_points: float = 5.0    # border points are correlated: the frame counts as this many
+    effective_points: float = 2.0    # border points are correlated: the frame counts as this many
                                      # independent ones (each residual weighs sqrt(this / M)).
                                      # 5 and 8 px (formerly 30 and 4) on tuning drive 11 (1.2 km,
                                      # 806 frames): network D+ MAE lat 7.3 m -> 1.2 m, oracle
-                                     # 0.016 -> 0.022 m; single images keep 4 px (their stages)
+                                     # 0.016 -> 0.022 m; single images keep 4 px (their stages).
+                                     # With the road-surface factor, 2 (drive 11, network D+):
+                                     # MAE lat 0.50 / 0.40 / 0.37 m, lon 0.76 / 0.57 / 0.51 m at 5 / 3 / 2
     single_frame_effective_points: float = 10.0   # the same for one image alone (Table I): there
                                      # the prior is the only other information
     light_range: float = 80.0        # m

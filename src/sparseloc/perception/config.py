@@ -67,7 +67,7 @@ class SemanticConfig:
     num_classes: int = 3
     channels: int = 64  # per-level conv block width
     convs_per_level: int = 1
-    revive_slope: float = 0.5  # training only: gradient slope below the evidence ReLU where it
+    revive_slope: float = 0.0  # training only: gradient slope below the evidence ReLU where it
                                # would raise the output (see heads.evidence_relu); 0 = plain ReLU
 
 
