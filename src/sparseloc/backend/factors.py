@@ -21,7 +21,7 @@ from typing import Callable
 import gtsam
 import numpy as np
 
-from ..geometry import PinholeCamera
+from ..geometry import PinholeCamera, skew
 
 
 def cauchy_whiten(r: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
@@ -131,7 +131,7 @@ def ground_error(T_world_vehicle: gtsam.Pose3, normal: np.ndarray, offset: float
         return e, None
     J = np.zeros((3, 6))
     # R' = R Exp(ω): a' = a + a × ω;  t' = t + R v
-    J[:2, :3] = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]]])
+    J[:2, :3] = skew(a)[:2]
     J[2, 3:] = n @ R
     return e, J
 

@@ -4,7 +4,8 @@ Each frame adds its pose, the odometry ``BetweenFactorPose3`` from the previous 
 lane-border factor (cost map at the projections of the visible map border points), one factor
 per associated traffic light and (beyond the paper; ``ground_sigma=None`` turns it off) one
 road-surface factor holding the body on the plane of the nearby map borders; GTSAM's
-incremental fixed-lag smoother keeps the last N poses and marginalises older ones. The newest pose comes out with its 6×6 marginal covariance.
+incremental fixed-lag smoother keeps the last N poses and marginalises older ones. The newest
+pose comes out with its 6×6 marginal covariance.
 """
 
 from __future__ import annotations
