@@ -262,3 +262,27 @@ def test_revive_slope_changes_training_gradients_only():
     assert not torch.allclose(grads[0], grads[1])
     with pytest.raises(ValueError, match="revive_slope"):
         validate(tiny_cfg(**{"semantic.revive_slope": 2.0}))
+
+
+def test_stochastic_depth_reaches_the_trunk_and_only_trains():
+    from torchvision.ops import StochasticDepth
+
+    images, _ = make_batch(4)
+    for p in (0.0, 0.3):
+        m = build(5, **{"backbone.stochastic_depth": p})
+        probs = [s.p for s in m.backbone.trunk.body.modules() if isinstance(s, StochasticDepth)]
+        n = len(probs)                                 # torchvision: p · (block index) / blocks
+        assert n > 10 and max(probs) == pytest.approx(p * (n - 1) / n)
+        m.eval()
+        with torch.no_grad():
+            e1, e2 = m(images)[0]["evidence"], m(images)[0]["evidence"]
+        torch.testing.assert_close(e1, e2)             # eval: no block is dropped
+    a, b = build(5, **{"backbone.stochastic_depth": 0.0}), build(5, **{"backbone.stochastic_depth": 0.5})
+    assert set(a.state_dict()) == set(b.state_dict())  # the same weights file either way
+    b.train()
+    torch.manual_seed(0)
+    f1 = b.backbone.trunk(images)["3"]
+    f2 = b.backbone.trunk(images)["3"]
+    assert not torch.allclose(f1, f2)                  # training: residual branches dropped at random
+    with pytest.raises(ValueError, match="stochastic_depth"):
+        validate(tiny_cfg(**{"backbone.stochastic_depth": 1.0}))

@@ -20,7 +20,7 @@ from sparseloc.perception.config import load_config, override
 from sparseloc.perception.data import BddPerceptionDataset, collate
 from sparseloc.perception.inference import Perception
 from sparseloc.perception.model import EvidentialMultiTaskNet
-from sparseloc.perception.train import METRIC_COLUMNS, train, training_step_losses
+from sparseloc.perception.train import METRIC_COLUMNS, task_gradient_norms, train, training_step_losses
 from sparseloc.sim.bdd_writer import Bdd100kWriter
 
 from conftest import tiny_network
@@ -164,6 +164,31 @@ def test_overfits_fixed_batch(data_dir):
     assert np.mean(total[-4:]) < 0.8 * np.mean(total[:4]), total
     for k in ("loss_semantic", "loss_objectness"):
         assert hist[-1][k] < 0.95 * hist[0][k], (k, [h[k] for h in hist])
+
+
+def test_task_gradient_norms(data_dir):
+    """Per-task gradient norms on the backbone: against .backward() on the same losses, linear in
+    det_weight for the detection share, independent of it for the semantic one, no grads left."""
+    torch.manual_seed(0)
+    model = EvidentialMultiTaskNet(tiny_cfg())
+    ds = BddPerceptionDataset(data_dir, "train", (H, W))
+    images, targets = collate([ds[0], ds[1]])
+    model.train()
+    norms = {}
+    for w in (1.0, 3.0):
+        torch.manual_seed(5)                      # the same RoI sampling each time
+        norms[w] = task_gradient_norms(model, images, targets, 0.5, w)
+    assert all(p.grad is None for p in model.parameters())
+    assert norms[3.0]["semantic"] == pytest.approx(norms[1.0]["semantic"], rel=1e-6)
+    assert norms[3.0]["detection"] == pytest.approx(3 * norms[1.0]["detection"], rel=1e-6)
+    assert norms[1.0]["detection"] <= sum(norms[1.0][k] for k in
+                                          ("loss_objectness", "loss_rpn_box_reg", "loss_classifier", "loss_box_nig")) + 1e-9
+    torch.manual_seed(5)
+    losses = training_step_losses(model, images, targets, 0.5, 1.0)
+    losses["loss_semantic"].backward()
+    ref = math.sqrt(sum(float((p.grad.double() ** 2).sum()) for p in model.backbone.parameters() if p.grad is not None))
+    assert norms[1.0]["semantic"] == pytest.approx(ref, rel=1e-6)
+    assert norms[1.0]["semantic"] > 0 and norms[1.0]["detection"] > 0
 
 
 def test_checkpoint_and_metrics(runs):

@@ -66,14 +66,15 @@ class EfficientNetTrunk(nn.Module):
     Args:
         name: torchvision builder name, ``efficientnet_b0`` … ``efficientnet_b7``.
         weights: optional local state_dict path (see :func:`load_local_weights`).
+        stochastic_depth: torchvision's ``stochastic_depth_prob`` (training only).
     """
 
-    def __init__(self, name: str, weights: str | Path | None = None):
+    def __init__(self, name: str, weights: str | Path | None = None, stochastic_depth: float = 0.2):
         super().__init__()
         builder = getattr(torchvision.models, name, None)
         if builder is None or not name.startswith("efficientnet_b"):
             raise ValueError(f"backbone {name!r} is not a torchvision efficientnet_b0..b7")
-        net = builder(weights=None)
+        net = builder(weights=None, stochastic_depth_prob=stochastic_depth)
         if weights is not None:
             load_local_weights(net, weights)
         self.body = net.features[: STAGE_INDICES[-1] + 1]
@@ -102,11 +103,13 @@ class BackboneWithFPN(nn.Module):
         name: EfficientNet variant.
         fpn_channels: FPN output channels (all levels).
         weights: optional local state_dict path for the trunk.
+        stochastic_depth: torchvision's ``stochastic_depth_prob`` of the trunk (training only).
     """
 
-    def __init__(self, name: str, fpn_channels: int, weights: str | Path | None = None):
+    def __init__(self, name: str, fpn_channels: int, weights: str | Path | None = None,
+                 stochastic_depth: float = 0.2):
         super().__init__()
-        self.trunk = EfficientNetTrunk(name, weights)
+        self.trunk = EfficientNetTrunk(name, weights, stochastic_depth)
         self.fpn = FeaturePyramidNetwork(self.trunk.out_channels, fpn_channels)
         self.out_channels = fpn_channels
 

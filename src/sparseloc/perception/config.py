@@ -45,10 +45,14 @@ class BackboneConfig:
     """torchvision EfficientNet (``efficientnet_b0`` … ``efficientnet_b7``), built with
     ``weights=None``. ``weights`` is an optional LOCAL state_dict (.pth) of the torchvision
     classification model (``features.*`` keys are used, ``classifier.*`` ignored); a relative path
-    is taken relative to the preset file's folder. ``None`` = random initialisation."""
+    is taken relative to the preset file's folder. ``None`` = random initialisation.
+    ``stochastic_depth``: torchvision's ``stochastic_depth_prob`` (the chance, growing to this
+    value with depth, that a block's residual branch is dropped in training; 0.2 is torchvision's
+    default). A regulariser for long schedules: eval outputs and weights do not depend on it."""
 
     name: str = "efficientnet_b0"
     weights: str | None = None
+    stochastic_depth: float = 0.2
 
 
 @dataclass(frozen=True)
@@ -140,6 +144,8 @@ def validate(cfg: PerceptionConfig) -> None:
         raise ValueError(f"perception config: input size {cfg.input.height}x{cfg.input.width} < 32")
     if not cfg.backbone.name.startswith("efficientnet_b"):
         raise ValueError(f"perception config: backbone {cfg.backbone.name!r} is not efficientnet_b0..b7")
+    if not 0.0 <= cfg.backbone.stochastic_depth < 1.0:
+        raise ValueError(f"perception config: backbone.stochastic_depth must be in [0, 1), got {cfg.backbone.stochastic_depth}")
     if not 0.0 <= cfg.semantic.revive_slope <= 1.0:
         raise ValueError(f"perception config: semantic.revive_slope must be in [0, 1], got {cfg.semantic.revive_slope}")
     if cfg.semantic.mode not in SEMANTIC_MODES:

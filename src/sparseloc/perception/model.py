@@ -68,7 +68,8 @@ class EvidentialMultiTaskNet(nn.Module):
         #: post-hoc maps of the eval outputs (evidence, box variances); identity until fitted
         self.recalibration = Recalibration()
 
-        self.backbone = BackboneWithFPN(cfg.backbone.name, cfg.fpn.channels, cfg.backbone.weights)
+        self.backbone = BackboneWithFPN(cfg.backbone.name, cfg.fpn.channels, cfg.backbone.weights,
+                                        cfg.backbone.stochastic_depth)
         c = self.backbone.out_channels
         self.semantic_head = SemanticHead(
             c, len(LEVEL_NAMES), cfg.semantic.channels, cfg.semantic.num_classes,

@@ -323,6 +323,30 @@ def _barrier(ctx: DistributedContext, device: torch.device) -> None:
         dist.barrier()
 
 
+def task_gradient_norms(model: EvidentialMultiTaskNet, images, targets, lambda_kl: float,
+                        det_weight: float) -> dict[str, float]:
+    """How strongly each task pulls on the shared backbone (trunk + FPN) in one batch.
+
+    Returns ``{"semantic": ‖∂L_sem/∂θ‖, "detection": ‖∂(det_weight · L_det)/∂θ‖}`` over the
+    backbone parameters θ, and the same for each detection term (``loss_objectness`` …, weighted
+    by ``det_weight``). AdamW scales each parameter's step by the running size of its whole
+    gradient, so when one task's share is far larger the other barely shapes the shared features.
+    Leaves no gradients behind.
+    """
+    losses = training_step_losses(model, images, targets, lambda_kl, det_weight)
+    params = [p for p in model.backbone.parameters() if p.requires_grad]
+
+    def norm(loss: torch.Tensor) -> float:
+        grads = torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True)
+        return float(torch.sqrt(sum((g.double() ** 2).sum() for g in grads if g is not None)))
+
+    det = det_weight * sum(losses[k] for k in DET_LOSS_KEYS)
+    out = {"semantic": norm(losses["loss_semantic"]), "detection": norm(det)}
+    for k in DET_LOSS_KEYS:
+        out[k] = norm(det_weight * losses[k])
+    return out
+
+
 class _TrainingStep(nn.Module):
     """:func:`training_step_losses` as a module, so that ``DistributedDataParallel`` can wrap the
     whole step (its forward must produce the losses for the gradient all-reduce)."""
