@@ -38,11 +38,12 @@ def main() -> None:
     cfg = model.cfg
     ds = BddPerceptionDataset(args.data, "train", (cfg.input.height, cfg.input.width))
     print(f"checkpoint {args.checkpoint}, {args.batches} batches of {args.batch_size} from {args.data}")
+    batches = [collate([ds[i] for i in range(b * args.batch_size, (b + 1) * args.batch_size)])
+               for b in range(args.batches)]
     for w in args.det_weight:
         rows = []
-        for b in range(args.batches):
-            images, targets = collate([ds[i] for i in range(b * args.batch_size, (b + 1) * args.batch_size)])
-            torch.manual_seed(b)
+        for b, (images, targets) in enumerate(batches):
+            torch.manual_seed(b)                     # the same RoI sampling for every weight
             rows.append(task_gradient_norms(model, images, targets, args.lambda_kl, w))
         mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
         ratio = np.median([r["detection"] / max(r["semantic"], 1e-12) for r in rows])

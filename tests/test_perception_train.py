@@ -20,7 +20,8 @@ from sparseloc.perception.config import load_config, override
 from sparseloc.perception.data import BddPerceptionDataset, collate
 from sparseloc.perception.inference import Perception
 from sparseloc.perception.model import EvidentialMultiTaskNet
-from sparseloc.perception.train import METRIC_COLUMNS, task_gradient_norms, train, training_step_losses
+from sparseloc.perception.train import (DET_LOSS_KEYS, METRIC_COLUMNS, task_gradient_norms, train,
+                                       training_step_losses)
 from sparseloc.sim.bdd_writer import Bdd100kWriter
 
 from conftest import tiny_network
@@ -181,8 +182,7 @@ def test_task_gradient_norms(data_dir):
     assert all(p.grad is None for p in model.parameters())
     assert norms[3.0]["semantic"] == pytest.approx(norms[1.0]["semantic"], rel=1e-6)
     assert norms[3.0]["detection"] == pytest.approx(3 * norms[1.0]["detection"], rel=1e-6)
-    assert norms[1.0]["detection"] <= sum(norms[1.0][k] for k in
-                                          ("loss_objectness", "loss_rpn_box_reg", "loss_classifier", "loss_box_nig")) + 1e-9
+    assert norms[1.0]["detection"] <= sum(norms[1.0][k] for k in DET_LOSS_KEYS) + 1e-9
     torch.manual_seed(5)
     losses = training_step_losses(model, images, targets, 0.5, 1.0)
     losses["loss_semantic"].backward()

@@ -340,8 +340,8 @@ def task_gradient_norms(model: EvidentialMultiTaskNet, images, targets, lambda_k
         grads = torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True)
         return float(torch.sqrt(sum((g.double() ** 2).sum() for g in grads if g is not None)))
 
-    det = det_weight * sum(losses[k] for k in DET_LOSS_KEYS)
-    out = {"semantic": norm(losses["loss_semantic"]), "detection": norm(det)}
+    out = {"semantic": norm(losses["loss_semantic"]),
+           "detection": norm(losses["loss"] - losses["loss_semantic"])}
     for k in DET_LOSS_KEYS:
         out[k] = norm(det_weight * losses[k])
     return out
