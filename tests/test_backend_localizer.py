@@ -129,6 +129,11 @@ def test_localize_cli_metrics_agree_with_evo(drive, tmp_path):
     # the rotation angle bounds each Euler component of small errors
     assert rot.get_statistic(metrics.StatisticsType.max) >= max(m["mae"]["yaw"], m["mae"]["pitch"]) - 1e-9
     assert (out / "errors.png").stat().st_size > 10_000
+    # estimates.csv is plain numbers: its times are the trajectory's, its sigmas positive
+    tab = np.genfromtxt(out / "estimates.csv", delimiter=",", names=True)
+    assert np.isfinite(tab["t"]).all()
+    np.testing.assert_allclose(tab["t"], est.timestamps, atol=1e-6)
+    assert (tab["sigma_y"] > 0).all() and (tab["border_points"] >= 0).all()
     # --no-ground drops the road-surface factor: the same run as the API without it
     r = CliRunner().invoke(main, ["localize", "--sequence", str(seq.root), "--oracle", "--no-ground",
                                   "--out", str(tmp_path / "loc2")])

@@ -230,7 +230,7 @@ def write_results(out: Path, seq: Sequence, res: LocalizationResult, extra: dict
     write_tum(out / "trajectory.tum", res.timestamps, res.poses)
     sig = np.sqrt(np.clip(np.diagonal(res.covariances, axis1=1, axis2=2), 0, None))
     rows = ["t,border_points,lights,sigma_roll,sigma_pitch,sigma_yaw,sigma_x,sigma_y,sigma_z"]
-    rows += [f"{t!r},{a},{b}," + ",".join(f"{v:.6g}" for v in s)
+    rows += [f"{float(t):.6f},{a},{b}," + ",".join(f"{v:.6g}" for v in s)
              for t, a, b, s in zip(res.timestamps, res.border_points, res.lights, sig)]
     (out / "estimates.csv").write_text("\n".join(rows) + "\n")
     metrics = dict(res.metrics or {})

@@ -75,7 +75,11 @@ class LocalizerConfig:
     relinearize_threshold: float = 0.005
     odometry_sigma: tuple[float, ...] | None = None   # per step [ω (3) rad, v (3) m]; None: from the data
     estimate_scale: bool = True      # estimate the wheel-odometry scale (tyre radius) online
-    scale_prior_sigma: float = 0.03  # prior on that scale around 1
+    scale_prior_sigma: float = 0.02  # prior on that scale around 1 (a tyre radius is known to ~2 %).
+                                     # 0.03 let the borders of the first straight pull the scale
+                                     # to 0.955 (truth 0.985) on tuning drive 12; the lon drift then
+                                     # turned into a lane jump at the first junction (network D+
+                                     # MAE lat 1.38 m; 0.02: 0.09 m; drive 11 and oracle unchanged)
     missing_odometry_sigma: tuple[float, ...] = (0.05, 0.05, 0.3, 5.0, 2.0, 0.5)
     ground_sigma: tuple[float, float, float] | None = (np.radians(0.6), np.radians(0.6), 0.05)
                                      # road-surface factor (beyond the paper): [pitch rad, roll rad,
