@@ -32,10 +32,23 @@ def test_maps_and_their_round_trip():
     assert torch.allclose(a2 / e2, va / ve)                    # the split is kept
     assert Recalibration.from_dict(rc.to_dict()) == rc
     assert Recalibration.from_dict(None).is_identity
+    # a checkpoint of the former form (one number per map) reads as the same map on every coordinate
+    assert Recalibration.from_dict({"evidence_scale": 2.0, "variance_scale": 3.0, "variance_power": 0.5}) == rc
+    # one map per coordinate: column c gets a_c·(σ²)^b_c
+    per = Recalibration(1.0, (1.0, 2.0, 3.0, 4.0), (1.0, 0.5, 1.0, 2.0))
+    a2, e2 = per.variances(va, ve)
+    want = torch.tensor([[1.0, 2.0, 3.0, 4.0]]) * total ** torch.tensor([[1.0, 0.5, 1.0, 2.0]])
+    assert torch.allclose(a2 + e2, want) and torch.allclose(a2 / e2, va / ve)
+    assert Recalibration.from_dict(per.to_dict()) == per and not per.is_identity
+    assert "y1 4·v^2" in per.describe_variance_maps()
     with pytest.raises(ValueError, match="evidence_scale"):
         Recalibration(0.0)
     with pytest.raises(ValueError, match="variance_power"):
         Recalibration(1.0, 1.0, float("nan"))
+    with pytest.raises(ValueError, match="4"):
+        Recalibration(1.0, (1.0, 2.0), 1.0)
+    with pytest.raises(ValueError, match="variance_scale"):
+        Recalibration(1.0, (1.0, 2.0, -3.0, 4.0), 1.0)
 
 
 def _dirichlet_samples(true_scale: float, n: int = 60000, seed: int = 0):
@@ -97,6 +110,35 @@ def test_variance_map_is_the_likelihood_optimum():
     noise = rng.normal(size=len(var)) ** 2 * 2.0             # errors that ignore var
     a, b, _ = fit_variance_map(noise, var)
     assert b < 0.06 and a * np.median(var) ** b == pytest.approx(np.mean(noise), rel=0.1)
+
+
+def test_one_variance_map_per_coordinate():
+    """Coordinates that err by different laws get their own maps; the pooled ENCE of the fit is
+    recomputed from its definition; a coordinate without samples keeps the identity."""
+    from sparseloc.perception.recalibration import fit_variance_maps, mapped_variance
+
+    rng = np.random.default_rng(4)
+    n = 20000
+    coord = np.tile(np.arange(4), n)
+    var = rng.uniform(0.5, 50.0, 4 * n)
+    law_a, law_b = np.array([0.2, 1.5, 0.3, 2.0]), np.array([0.6, 0.3, 0.9, 0.3])
+    err2 = (rng.normal(size=4 * n) * np.sqrt(law_a[coord] * var ** law_b[coord])) ** 2
+    a, b, ence_after = fit_variance_maps(err2, var, coord)
+    np.testing.assert_allclose(b, law_b, atol=0.1)
+    np.testing.assert_allclose(np.array(a) * 10.0 ** np.array(b), law_a * 10.0 ** law_b, rtol=0.25)
+    for j in range(4):                                 # each coordinate is its own single-map fit
+        assert (a[j], b[j]) == fit_variance_map(err2[coord == j], var[coord == j])[:2]
+    s2 = mapped_variance(var, coord, a, b)
+    assert s2[5] == pytest.approx(a[coord[5]] * var[5] ** b[coord[5]])
+    acc = ENCEAccumulator(15)
+    acc.update(np.zeros(len(s2)), s2, np.sqrt(err2))
+    assert acc.ence == pytest.approx(ence_after)
+    # one map for all would miss the y coordinates' larger errors
+    a1, b1, ence_one = fit_variance_map(err2, var)
+    assert ence_after < ence_one
+    sel = coord != 3
+    a, b, _ = fit_variance_maps(err2[sel], var[sel], coord[sel])
+    assert (a[3], b[3]) == (1.0, 1.0)
 
 
 def test_fits_of_nothing_are_the_identity():

@@ -269,8 +269,7 @@ def recalibrate_cmd(checkpoint, data_dir, split, out, max_images, bins) -> None:
     click.echo(f"fitted on {s['images']} images of {data_dir} [{split}] "
                f"({s['pixels']} pixels, {s['box_coordinates'] // 4} matched boxes)")
     click.echo(f"  evidence x {rc.evidence_scale:.4g}        ECE  {pct(s['ece_before'])} -> {pct(s['ece_after'])}")
-    click.echo(f"  variance {rc.variance_scale:.4g} * v^{rc.variance_power:.3g}   "
-               f"ENCE {pct(s['ence_before'])} -> {pct(s['ence_after'])}")
+    click.echo(f"  variance {rc.describe_variance_maps()}   ENCE {pct(s['ence_before'])} -> {pct(s['ence_after'])}")
     click.echo(f"checkpoint in {s['checkpoint']}")
 
 

@@ -7,15 +7,20 @@ stored in the checkpoint, fix their size without touching the ranking:
 
 - semantic: evidence e → c·e (α = c·e + 1). c > 1 sharpens the Dirichlet mean, c < 1 flattens
   it; the arg-max never changes, so the IoU does not either. c minimises the ECE of the split.
-- boxes: total variance σ² → a·(σ²)^b, aleatoric and epistemic parts scaled alike. (a, b)
-  maximise the Gaussian likelihood of the matched boxes' coordinate errors (b = 1 is plain
-  variance scaling). Not the ENCE itself: the ENCE is not a proper score — a constant σ puts
-  every sample in one bin and scores ≈ 0 on the split it was fitted to — and an ENCE search
-  drifts toward that (on the shipped network's val split it chose b = 0.2, the end of its grid:
-  held-out ENCE 30.7 %, NLL 0.811). The likelihood fit chose b = 0.12: held-out ENCE 28.9 %,
-  NLL 0.791. (The ENCE of 260 boxes is that noisy: b = 0.113 gives 24.2 %. A calibrated
-  predictor with these σ's would score about 13 %:
-  :meth:`~sparseloc.perception.calibration.ENCEAccumulator.ence_floor`.)
+- boxes: total variance σ² → a_c·(σ²)^b_c, one map per box coordinate c (x_min, y_min, x_max,
+  y_max), aleatoric and epistemic parts scaled alike. (a_c, b_c) maximise the Gaussian
+  likelihood of the matched boxes' errors in that coordinate (b = 1 is plain variance scaling).
+  One map per coordinate because the coordinates err differently: the traffic lights are tall,
+  and their y edges err about twice as much (in variance) as their x edges while the network's
+  variances say so only weakly. On the shipped network's held-out set a single map scored NLL
+  1.048 and ENCE 24.2 % (floor 13.0 %), one per coordinate NLL 1.012 and 18.8 % (floor 11.4 %).
+  The fit maximises the likelihood, not the ENCE itself: the ENCE is not a proper score — a
+  constant σ puts every sample in one bin and scores ≈ 0 on the split it was fitted to — and an ENCE search
+  drifts toward that (on the former network's val split it chose b = 0.2, the end of its grid:
+  held-out ENCE 30.7 %, NLL 0.811; the likelihood fit, one map for all coordinates then, chose
+  b = 0.12: 28.9 %, NLL 0.791). The ENCE of a few hundred boxes is noisy; a calibrated predictor
+  with the same σ's would score 11–13 % here:
+  :meth:`~sparseloc.perception.calibration.ENCEAccumulator.ence_floor`.
 
 :func:`collect` gathers a subsample of labelled pixels (evidence, label) and the matched boxes
 (mean, variance, truth) of a split; :func:`fit` does the searches; ``sparseloc recalibrate``
@@ -43,26 +48,42 @@ class Recalibration:
     """The two maps (identity by default). See the module doc."""
 
     evidence_scale: float = 1.0
-    variance_scale: float = 1.0
-    variance_power: float = 1.0
+    variance_scale: float | tuple[float, float, float, float] = 1.0   # a: one number or one per
+    variance_power: float | tuple[float, float, float, float] = 1.0   # b: coordinate (x0,y0,x1,y1)
 
     def __post_init__(self) -> None:
-        for name in ("evidence_scale", "variance_scale", "variance_power"):
-            v = float(getattr(self, name))
-            if not (np.isfinite(v) and v > 0):
-                raise ValueError(f"recalibration: {name} must be finite and > 0, got {v}")
-            object.__setattr__(self, name, v)
+        v = float(self.evidence_scale)
+        if not (np.isfinite(v) and v > 0):
+            raise ValueError(f"recalibration: evidence_scale must be finite and > 0, got {v}")
+        object.__setattr__(self, "evidence_scale", v)
+        for name in ("variance_scale", "variance_power"):
+            raw = getattr(self, name)
+            vals = np.atleast_1d(np.asarray(raw, dtype=np.float64))
+            if vals.shape not in ((1,), (4,)):
+                raise ValueError(f"recalibration: {name} must be one number or 4 (one per box "
+                                 f"coordinate), got {raw!r}")
+            if not (np.all(np.isfinite(vals)) and np.all(vals > 0)):
+                raise ValueError(f"recalibration: {name} must be finite and > 0, got {raw!r}")
+            object.__setattr__(self, name, tuple(float(x) for x in np.broadcast_to(vals, (4,))))
 
     @property
     def is_identity(self) -> bool:
-        return self.evidence_scale == 1.0 and self.variance_scale == 1.0 and self.variance_power == 1.0
+        return (self.evidence_scale == 1.0 and all(a == 1.0 for a in self.variance_scale)
+                and all(b == 1.0 for b in self.variance_power))
 
-    def to_dict(self) -> dict[str, float]:
-        return asdict(self)
+    def describe_variance_maps(self) -> str:
+        """'x0 a·v^b, y0 …' for logs."""
+        return ", ".join(f"{c} {a:.3g}·v^{b:.2g}" for c, a, b in
+                         zip(("x0", "y0", "x1", "y1"), self.variance_scale, self.variance_power))
+
+    def to_dict(self) -> dict:
+        return {"evidence_scale": self.evidence_scale, "variance_scale": list(self.variance_scale),
+                "variance_power": list(self.variance_power)}
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "Recalibration":
-        return cls(**{k: float(v) for k, v in (d or {}).items()
+        """From :meth:`to_dict`'s form; older checkpoints hold one number per map."""
+        return cls(**{k: v for k, v in (d or {}).items()
                       if k in ("evidence_scale", "variance_scale", "variance_power")})
 
     def evidence(self, e: torch.Tensor) -> torch.Tensor:
@@ -71,11 +92,14 @@ class Recalibration:
 
     def variances(self, var_aleatoric: torch.Tensor, var_epistemic: torch.Tensor
                   ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(N,4) aleatoric and epistemic variances → the same after the variance map."""
-        if self.variance_scale == 1.0 and self.variance_power == 1.0:
+        """(N,4) aleatoric and epistemic variances → the same after the variance map of each
+        coordinate (column)."""
+        if all(a == 1.0 for a in self.variance_scale) and all(b == 1.0 for b in self.variance_power):
             return var_aleatoric, var_epistemic
         total = (var_aleatoric + var_epistemic).clamp(min=1e-12)
-        factor = self.variance_scale * total ** (self.variance_power - 1.0)
+        a = torch.tensor(self.variance_scale, dtype=total.dtype, device=total.device)
+        b = torch.tensor(self.variance_power, dtype=total.dtype, device=total.device)
+        factor = a * total ** (b - 1.0)
         return var_aleatoric * factor, var_epistemic * factor
 
 
@@ -88,12 +112,14 @@ class CalibrationSamples:
         labels: (P,) their class.
         box_error2: (M,) squared error (y − μ)² of each coordinate of the matched boxes (px²).
         box_var: (M,) its predicted total variance (px²).
+        box_coord: (M,) which coordinate it is: 0..3 = x_min, y_min, x_max, y_max.
     """
 
     evidence: np.ndarray
     labels: np.ndarray
     box_error2: np.ndarray
     box_var: np.ndarray
+    box_coord: np.ndarray
 
 
 def dirichlet_mean(evidence: np.ndarray, scale: float = 1.0) -> np.ndarray:
@@ -123,6 +149,33 @@ def fit_evidence_scale(evidence: np.ndarray, labels: np.ndarray, bins: int = 15)
     scores = np.array([ece_of(evidence, labels, 10.0**g, bins) for g in EVIDENCE_LOG10])
     best = _argmin_closest_to_zero(scores, EVIDENCE_LOG10)
     return float(10.0 ** EVIDENCE_LOG10[best]), float(scores[best])
+
+
+def mapped_variance(var: np.ndarray, coord: np.ndarray, scale, power) -> np.ndarray:
+    """(M,) variances → a_c·var^b_c with c = ``coord`` (M,) ints 0..3; ``scale``/``power``: 4
+    values (one per coordinate) or one."""
+    a = np.broadcast_to(np.asarray(scale, dtype=np.float64), (4,))
+    b = np.broadcast_to(np.asarray(power, dtype=np.float64), (4,))
+    c = np.asarray(coord, dtype=np.int64)
+    return a[c] * np.maximum(np.asarray(var, dtype=np.float64), 1e-12) ** b[c]
+
+
+def fit_variance_maps(error2: np.ndarray, var: np.ndarray, coord: np.ndarray, bins: int = 15
+                      ) -> tuple[tuple[float, ...], tuple[float, ...], float]:
+    """(a (4,), b (4,), ENCE after over all coordinates): :func:`fit_variance_map` on each box
+    coordinate's samples (a coordinate without samples keeps the identity)."""
+    e2 = np.asarray(error2, dtype=np.float64)
+    c = np.asarray(coord, dtype=np.int64)
+    a, b = [1.0] * 4, [1.0] * 4
+    for j in range(4):
+        sel = c == j
+        if sel.any():
+            a[j], b[j], _ = fit_variance_map(e2[sel], np.asarray(var)[sel], bins)
+    if len(e2) == 0:
+        return tuple(a), tuple(b), float("nan")
+    acc = ENCEAccumulator(bins)
+    acc.update(np.zeros(len(e2)), mapped_variance(var, c, a, b), np.sqrt(e2))
+    return tuple(a), tuple(b), acc.ence
 
 
 def variance_nll(error2: np.ndarray, var: np.ndarray, scale: float, power: float) -> float:
@@ -179,7 +232,7 @@ def collect(model: torch.nn.Module, batches: Iterable, device: torch.device | st
     saved = getattr(model, "recalibration", None)
     model.eval()
     model.recalibration = Recalibration()
-    ev, lab, err2, var = [], [], [], []
+    ev, lab, err2, var, coord = [], [], [], [], []
     try:
         for images, targets in batches:
             for res, tgt in zip(model(images.to(device)), targets):
@@ -200,6 +253,7 @@ def collect(model: torch.nn.Module, batches: Iterable, device: torch.device | st
                     for j, g in ence_matches(res["scores"].float().cpu().numpy(), iou):
                         err2.append((gt[g] - boxes[j]) ** 2)
                         var.append(v[j])
+                        coord.append(np.arange(4))
     finally:
         model.recalibration = saved if saved is not None else Recalibration()
         model.train(was_training)
@@ -209,6 +263,7 @@ def collect(model: torch.nn.Module, batches: Iterable, device: torch.device | st
         labels=np.concatenate(lab) if lab else np.zeros(0, dtype=np.int64),
         box_error2=np.concatenate(err2) if err2 else np.zeros(0),
         box_var=np.concatenate(var) if var else np.zeros(0),
+        box_coord=np.concatenate(coord) if coord else np.zeros(0, dtype=np.int64),
     )
 
 
@@ -216,7 +271,7 @@ def fit(samples: CalibrationSamples, bins: int = 15) -> tuple[Recalibration, dic
     """Fit both maps. Returns the :class:`Recalibration` and a summary (ECE / ENCE on the
     samples before and after, sample counts)."""
     c, ece_after = fit_evidence_scale(samples.evidence, samples.labels, bins)
-    a, b, ence_after = fit_variance_map(samples.box_error2, samples.box_var, bins)
+    a, b, ence_after = fit_variance_maps(samples.box_error2, samples.box_var, samples.box_coord, bins)
     summary = {
         "pixels": int(len(samples.labels)),
         "box_coordinates": int(len(samples.box_var)),

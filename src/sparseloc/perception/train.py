@@ -605,7 +605,7 @@ def train(
             if progress:
                 tqdm.write(f"recalibrated on val: evidence x {rc.evidence_scale:.3g} (ECE "
                            f"{fit_summary['ece_before']:.3f} -> {fit_summary['ece_after']:.3f}), variance "
-                           f"{rc.variance_scale:.3g}·v^{rc.variance_power:.2g} (ENCE "
+                           f"{rc.describe_variance_maps()} (ENCE "
                            f"{fit_summary['ence_before']:.3f} -> {fit_summary['ence_after']:.3f})")
         _barrier(ctx, device)  # every process returns once the last checkpoint is written
     finally:
