@@ -13,12 +13,12 @@ stored in the checkpoint, fix their size without touching the ranking:
   One map per coordinate because the coordinates err differently: the traffic lights are tall,
   and their y edges err about twice as much (in variance) as their x edges while the network's
   variances say so only weakly. On the shipped network's held-out set a single map scored NLL
-  1.048 and ENCE 24.2 % (floor 13.0 %), one per coordinate NLL 1.012 and 18.8 % (floor 11.4 %).
+  1.047 and ENCE 23.5 % (floor 12.3 %), one per coordinate NLL 1.012 and 20.5 % (floor 11.1 %).
   The fit maximises the likelihood, not the ENCE itself: the ENCE is not a proper score — a
-  constant σ puts every sample in one bin and scores ≈ 0 on the split it was fitted to — and an ENCE search
-  drifts toward that (on the former network's val split it chose b = 0.2, the end of its grid:
-  held-out ENCE 30.7 %, NLL 0.811; the likelihood fit, one map for all coordinates then, chose
-  b = 0.12: 28.9 %, NLL 0.791). The ENCE of a few hundred boxes is noisy; a calibrated predictor
+  constant σ puts every sample in one bin and scores ≈ 0 on the split it was fitted to — and an
+  ENCE search drifts toward that (on the former network's val split it chose b = 0.2, the end of
+  its grid: held-out ENCE 30.7 %, NLL 0.811; the likelihood fit, one map for all coordinates
+  then, chose b = 0.12: 28.9 %, NLL 0.791). The ENCE of a few hundred boxes is noisy; a calibrated predictor
   with the same σ's would score 11–13 % here:
   :meth:`~sparseloc.perception.calibration.ENCEAccumulator.ence_floor`.
 
@@ -29,7 +29,7 @@ writes the result into a checkpoint, and ``sparseloc train`` does so after its l
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Iterable
 
 import numpy as np
