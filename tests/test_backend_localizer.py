@@ -37,6 +37,22 @@ def test_oracle_localization_is_much_better_than_odometry(drive):
     assert loc.border_points.mean() > 50
 
 
+def test_the_odometry_scale_is_estimated(drive):
+    """The simulator's wheel odometry reads 1.5 % long (its scale_bias): the online scale must
+    come out near 1 / 1.015 with the oracle's borders, and stay 1 when it is not estimated."""
+    import json
+
+    seq, hd, index = drive
+    bias = json.loads((seq.root / "sparseloc_sim.json").read_text())["odometry_model"]["scale_bias"]
+    res = localize_sequence(seq, hd, OraclePerception(seq, index), CFG, progress=False)
+    assert res.odometry_scale.shape == (len(seq),) and res.odometry_scale[0] == pytest.approx(1.0, abs=0.01)
+    assert res.odometry_scale[-1] == pytest.approx(1.0 / (1.0 + bias), abs=0.006)
+    off = localize_sequence(seq, hd, OraclePerception(seq, index),
+                            dataclasses.replace(CFG, estimate_scale=False), progress=False)
+    assert off.odometry_scale is None
+    assert off.metrics["mae"]["lon"] > res.metrics["mae"]["lon"]
+
+
 def test_recovers_after_a_perception_blackout(drive):
     seq, hd, index = drive
     res = localize_sequence(seq, hd, OraclePerception(seq, index), CFG, progress=False, blackout=(8.0, 11.0))
@@ -134,6 +150,7 @@ def test_localize_cli_metrics_agree_with_evo(drive, tmp_path):
     assert np.isfinite(tab["t"]).all()
     np.testing.assert_allclose(tab["t"], est.timestamps, atol=1e-6)
     assert (tab["sigma_y"] > 0).all() and (tab["border_points"] >= 0).all()
+    assert np.all(np.abs(tab["odometry_scale"] - 1.0) < 0.05)
     # --no-ground drops the road-surface factor: the same run as the API without it
     r = CliRunner().invoke(main, ["localize", "--sequence", str(seq.root), "--oracle", "--no-ground",
                                   "--out", str(tmp_path / "loc2")])

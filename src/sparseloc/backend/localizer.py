@@ -168,7 +168,7 @@ class Localizer:
         self._prior = (as_pose3(T), sigma)
         self._last_pose = as_pose3(T)
         self._pending_first = True
-        self.scale = 1.0
+        self.scale = 1.0     # the current estimate of the wheel-odometry scale (1: not estimated)
 
     @property
     def initialized(self) -> bool:
