@@ -55,9 +55,15 @@ class LocalizerConfig:
     image_margin: float = 10.0       # px: border points must project this far inside the image
                                      # (the cost map ramps to its cap outside: points near the edge
                                      # would be pulled into the image)
-    occlusion_px: float = 6.0        # drop border points that project farther than this from any
+    occlusion_px: float = 10.0       # drop border points that project farther than this from any
                                      # drivable pixel: something (a car) hides the road there, and
-                                     # its outline would pull the hidden points onto it
+                                     # its outline would pull the hidden points onto it. 6 px (the
+                                     # former value) also dropped the border ends at junctions,
+                                     # where the network's drivable area falls short of the kerb
+                                     # corners, and with them the longitudinal cue before a turn:
+                                     # on tuning drive 12 one start in five (seed 2) entered the
+                                     # first turn 1.5 m short and left it one lane over (D+ MAE lat
+                                     # 1.34 m); 10 px: 0.15 m, the other starts and drive 11 the same
     effective_points: float = 2.0    # border points are correlated: the frame counts as this many
                                      # independent ones (each residual weighs sqrt(this / M)).
                                      # 5 and 8 px (formerly 30 and 4) on tuning drive 11 (1.2 km,
