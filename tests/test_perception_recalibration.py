@@ -134,7 +134,7 @@ def test_one_variance_map_per_coordinate():
     acc.update(np.zeros(len(s2)), s2, np.sqrt(err2))
     assert acc.ence == pytest.approx(ence_after)
     # one map for all would miss the y coordinates' larger errors
-    a1, b1, ence_one = fit_variance_map(err2, var)
+    ence_one = fit_variance_map(err2, var)[2]
     assert ence_after < ence_one
     sel = coord != 3
     a, b, _ = fit_variance_maps(err2[sel], var[sel], coord[sel])
