@@ -84,7 +84,8 @@ def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lig
 
     \b
     Writes OUT/trajectory.tum (poses), OUT/estimates.csv (per frame: border points, lights,
-    sigmas of the 6x6 covariance, the online estimate of the wheel-odometry scale), and when the sequence has ground truth: OUT/groundtruth.tum,
+    sigmas of the 6x6 covariance, the online estimate of the wheel-odometry scale), and when
+    the sequence has ground truth: OUT/groundtruth.tum,
     OUT/metrics.json (RMSE and MAE of lon, lat, z [m] and yaw, pitch, roll [deg]; frames;
     max_lat) and OUT/errors.png. A sequence without odometry gets it emulated from its
     ground-truth poses with the simulator's motion model.

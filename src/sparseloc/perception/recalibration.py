@@ -134,9 +134,23 @@ def ece_of(evidence: np.ndarray, labels: np.ndarray, scale: float, bins: int = 1
     return acc.ece
 
 
-def ence_of(error2: np.ndarray, var: np.ndarray, scale: float, power: float, bins: int = 15) -> float:
+def mapped_variance(var: np.ndarray, coord: np.ndarray | None, scale, power) -> np.ndarray:
+    """(M,) variances → a_c·var^b_c with c = ``coord`` (M,) ints 0..3; ``scale``/``power``: 4
+    values (one per coordinate) or one. ``coord=None``: one map (scalars) for every sample."""
+    v = np.maximum(np.asarray(var, dtype=np.float64), 1e-12)
+    if coord is None:
+        return float(scale) * v ** float(power)
+    a = np.broadcast_to(np.asarray(scale, dtype=np.float64), (4,))
+    b = np.broadcast_to(np.asarray(power, dtype=np.float64), (4,))
+    c = np.asarray(coord, dtype=np.int64)
+    return a[c] * v ** b[c]
+
+
+def ence_of(error2: np.ndarray, var: np.ndarray, scale, power, bins: int = 15,
+            coord: np.ndarray | None = None) -> float:
+    """ENCE of the errors under the variances after :func:`mapped_variance`."""
     acc = ENCEAccumulator(bins)
-    v = scale * np.maximum(np.asarray(var, dtype=np.float64), 1e-12) ** power
+    v = mapped_variance(var, coord, scale, power)
     acc.update(np.zeros(len(v)), v, np.sqrt(np.asarray(error2, dtype=np.float64)))
     return acc.ence
 
@@ -149,15 +163,6 @@ def fit_evidence_scale(evidence: np.ndarray, labels: np.ndarray, bins: int = 15)
     scores = np.array([ece_of(evidence, labels, 10.0**g, bins) for g in EVIDENCE_LOG10])
     best = _argmin_closest_to_zero(scores, EVIDENCE_LOG10)
     return float(10.0 ** EVIDENCE_LOG10[best]), float(scores[best])
-
-
-def mapped_variance(var: np.ndarray, coord: np.ndarray, scale, power) -> np.ndarray:
-    """(M,) variances → a_c·var^b_c with c = ``coord`` (M,) ints 0..3; ``scale``/``power``: 4
-    values (one per coordinate) or one."""
-    a = np.broadcast_to(np.asarray(scale, dtype=np.float64), (4,))
-    b = np.broadcast_to(np.asarray(power, dtype=np.float64), (4,))
-    c = np.asarray(coord, dtype=np.int64)
-    return a[c] * np.maximum(np.asarray(var, dtype=np.float64), 1e-12) ** b[c]
 
 
 def fit_variance_maps(error2: np.ndarray, var: np.ndarray, coord: np.ndarray, bins: int = 15
@@ -173,15 +178,13 @@ def fit_variance_maps(error2: np.ndarray, var: np.ndarray, coord: np.ndarray, bi
             a[j], b[j], _ = fit_variance_map(e2[sel], np.asarray(var)[sel], bins)
     if len(e2) == 0:
         return tuple(a), tuple(b), float("nan")
-    acc = ENCEAccumulator(bins)
-    acc.update(np.zeros(len(e2)), mapped_variance(var, c, a, b), np.sqrt(e2))
-    return tuple(a), tuple(b), acc.ence
+    return tuple(a), tuple(b), ence_of(e2, var, a, b, bins, coord=c)
 
 
 def variance_nll(error2: np.ndarray, var: np.ndarray, scale: float, power: float) -> float:
     """Mean Gaussian negative log-likelihood (without the constant ½·log 2π) of errors with
     squared values ``error2`` (M,) under variances ``scale · var^power`` (M,)."""
-    s2 = scale * np.maximum(np.asarray(var, dtype=np.float64), 1e-12) ** power
+    s2 = mapped_variance(var, None, scale, power)
     return float(np.mean(0.5 * np.log(s2) + 0.5 * np.asarray(error2, dtype=np.float64) / s2))
 
 
