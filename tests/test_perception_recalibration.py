@@ -49,6 +49,20 @@ def test_maps_and_their_round_trip():
         Recalibration(1.0, (1.0, 2.0), 1.0)
     with pytest.raises(ValueError, match="variance_scale"):
         Recalibration(1.0, (1.0, 2.0, -3.0, 4.0), 1.0)
+    # with the box extent: column c also gets (extent along c's axis)^d_c, at least 1 px
+    sized = Recalibration(1.0, 2.0, 0.5, (2.0, 1.0, 0.0, -1.0))
+    boxes = torch.tensor([[10.0, 20.0, 13.0, 28.0]])                 # 3 px wide, 8 px tall
+    a2, e2 = sized.variances(va, ve, boxes)
+    extent = torch.tensor([[3.0, 8.0, 3.0, 8.0]])
+    want = 2.0 * total**0.5 * extent ** torch.tensor([[2.0, 1.0, 0.0, -1.0]])
+    assert torch.allclose(a2 + e2, want) and torch.allclose(a2 / e2, va / ve)
+    thin = torch.tensor([[10.0, 20.0, 10.5, 28.0]])                  # 0.5 px wide counts as 1
+    assert torch.allclose(sum(sized.variances(va, ve, thin))[0, 0], 2.0 * total[0, 0] ** 0.5)
+    assert Recalibration.from_dict(sized.to_dict()) == sized and "x0 2·v^0.5·w^2" in sized.describe_variance_maps()
+    with pytest.raises(ValueError, match="boxes"):
+        sized.variances(va, ve)
+    assert Recalibration(1.0, 1.0, 1.0, -1.0).size_power == (-1.0,) * 4     # d may be negative
+    assert Recalibration.from_dict({"variance_power": 0.5}).size_power == (0.0,) * 4
 
 
 def _dirichlet_samples(true_scale: float, n: int = 60000, seed: int = 0):
@@ -82,8 +96,8 @@ def test_variance_map_recovers_a_known_power_law():
     var = rng.uniform(0.5, 50.0, 40000)
     true = 0.2 * var**0.6                                   # the real error variance
     err2 = (rng.normal(size=len(var)) * np.sqrt(true)) ** 2
-    a, b, ence_after = fit_variance_map(err2, var)
-    assert b == pytest.approx(0.6, abs=0.1)
+    a, b, d, ence_after = fit_variance_map(err2, var)
+    assert d == 0.0 and b == pytest.approx(0.6, abs=0.1)
     mid = 10.0
     assert a * mid**b == pytest.approx(0.2 * mid**0.6, rel=0.25)
     assert ence_after < 0.25 * ence_of(err2, var, 1.0, 1.0)
@@ -102,13 +116,13 @@ def test_variance_map_is_the_likelihood_optimum():
     rng = np.random.default_rng(2)
     var = rng.lognormal(1.0, 0.8, 5000)
     err2 = (rng.normal(size=len(var)) * np.sqrt(3.0 * var**0.4)) ** 2
-    a, b, _ = fit_variance_map(err2, var)
+    a, b, _, _ = fit_variance_map(err2, var)
     ref = minimize(lambda p: variance_nll(err2, var, np.exp(p[0]), p[1]), [0.0, 1.0], method="Nelder-Mead",
                    options={"xatol": 1e-6, "fatol": 1e-10})
     assert b == pytest.approx(ref.x[1], abs=0.011)            # the grid step is 0.02
     assert variance_nll(err2, var, a, b) == pytest.approx(ref.fun, abs=1e-4)
     noise = rng.normal(size=len(var)) ** 2 * 2.0             # errors that ignore var
-    a, b, _ = fit_variance_map(noise, var)
+    a, b, _, _ = fit_variance_map(noise, var)
     assert b < 0.06 and a * np.median(var) ** b == pytest.approx(np.mean(noise), rel=0.1)
 
 
@@ -123,7 +137,8 @@ def test_one_variance_map_per_coordinate():
     var = rng.uniform(0.5, 50.0, 4 * n)
     law_a, law_b = np.array([0.2, 1.5, 0.3, 2.0]), np.array([0.6, 0.3, 0.9, 0.3])
     err2 = (rng.normal(size=4 * n) * np.sqrt(law_a[coord] * var ** law_b[coord])) ** 2
-    a, b, ence_after = fit_variance_maps(err2, var, coord)
+    a, b, d, ence_after = fit_variance_maps(err2, var, coord)
+    assert d == (0.0,) * 4
     np.testing.assert_allclose(b, law_b, atol=0.1)
     np.testing.assert_allclose(np.array(a) * 10.0 ** np.array(b), law_a * 10.0 ** law_b, rtol=0.25)
     for j in range(4):                                 # each coordinate is its own single-map fit
@@ -134,16 +149,50 @@ def test_one_variance_map_per_coordinate():
     acc.update(np.zeros(len(s2)), s2, np.sqrt(err2))
     assert acc.ence == pytest.approx(ence_after)
     # one map for all would miss the y coordinates' larger errors
-    ence_one = fit_variance_map(err2, var)[2]
+    ence_one = fit_variance_map(err2, var)[3]
     assert ence_after < ence_one
     sel = coord != 3
-    a, b, _ = fit_variance_maps(err2[sel], var[sel], coord[sel])
-    assert (a[3], b[3]) == (1.0, 1.0)
+    a, b, d, _ = fit_variance_maps(err2[sel], var[sel], coord[sel])
+    assert (a[3], b[3], d[3]) == (1.0, 1.0, 0.0)
+
+
+def test_variance_map_with_the_box_extent_recovers_a_known_law():
+    """Errors that grow with the box (σ² ∝ extent^1.8) and only weakly with the variance: the
+    fit finds both exponents, is the likelihood optimum (scipy in (log a, b, d)), and its ENCE is
+    recomputed from the definition; without the extent the same data are fitted worse (NLL; the
+    ENCE, not a proper score, cannot tell: the extent is independent of the variance here)."""
+    from scipy.optimize import minimize
+
+    from sparseloc.perception.recalibration import box_extent, fit_variance_maps, variance_nll
+
+    rng = np.random.default_rng(5)
+    n = 30000
+    var = rng.lognormal(0.5, 0.7, n)
+    size = rng.uniform(2.0, 40.0, n)
+    err2 = (rng.normal(size=n) * np.sqrt(0.05 * var**0.3 * size**1.8)) ** 2
+    a, b, d, ence_after = fit_variance_map(err2, var, size=size)
+    assert b == pytest.approx(0.3, abs=0.06) and d == pytest.approx(1.8, abs=0.1)
+    ref = minimize(lambda p: variance_nll(err2, var, np.exp(p[0]), p[1], size, p[2]), [0.0, 1.0, 0.0],
+                   method="Nelder-Mead", options={"xatol": 1e-7, "fatol": 1e-11, "maxiter": 4000})
+    assert variance_nll(err2, var, a, b, size, d) == pytest.approx(ref.fun, abs=2e-4)
+    acc = ENCEAccumulator(15)
+    acc.update(np.zeros(n), a * var**b * size**d, np.sqrt(err2))
+    assert acc.ence == pytest.approx(ence_after)
+    assert variance_nll(err2, var, a, b, size, d) < variance_nll(err2, var, *fit_variance_map(err2, var)[:2])
+    # the extents of samples: width for x coordinates, height for y
+    boxes = np.array([[0.0, 0.0, 4.0, 10.0], [5.0, 5.0, 5.2, 7.0]])
+    np.testing.assert_allclose(box_extent(boxes), [[4.0, 10.0, 4.0, 10.0], [1.0, 2.0, 1.0, 2.0]])
+    np.testing.assert_allclose(box_extent(boxes, np.array([1, 2])), [10.0, 1.0])
+    coord = np.tile(np.arange(4), n // 4)
+    a4, b4, d4, _ = fit_variance_maps(err2, var, coord, size=size)
+    for j in range(4):
+        assert (a4[j], b4[j], d4[j]) == fit_variance_map(err2[coord == j], var[coord == j],
+                                                         size=size[coord == j])[:3]
 
 
 def test_fits_of_nothing_are_the_identity():
     assert fit_evidence_scale(np.zeros((0, 3)), np.zeros(0, int))[0] == 1.0
-    assert fit_variance_map(np.zeros(0), np.zeros(0))[:2] == (1.0, 1.0)
+    assert fit_variance_map(np.zeros(0), np.zeros(0))[:3] == (1.0, 1.0, 0.0)
 
 
 @pytest.fixture(scope="module")

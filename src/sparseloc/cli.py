@@ -255,8 +255,9 @@ def recalibrate_cmd(checkpoint, data_dir, split, out, max_images, bins) -> None:
 
     \b
     semantic  evidence e -> c*e, c minimising the ECE (the arg-max, hence mIoU, is unchanged)
-    boxes     variance v -> a_c*v^b_c per box coordinate c (x0, y0, x1, y1), (a_c, b_c) of
-              maximum likelihood of the matched boxes' errors in that coordinate
+    boxes     variance v -> a_c*v^b_c*s^d_c per box coordinate c (x0, y0, x1, y1), s the box's
+              width (x) or height (y); (a_c, b_c, d_c) of maximum likelihood of the matched
+              boxes' errors in that coordinate
     `sparseloc train` does this on its val split after the last epoch; run it again after
     fine-tuning or to fit on other data. Every command that loads the checkpoint applies it.
     """

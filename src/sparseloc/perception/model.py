@@ -169,7 +169,7 @@ class EvidentialMultiTaskNet(nn.Module):
             key = "logits"
         out = []
         for i, det in enumerate(detections):
-            va, ve = rc.variances(det["var_aleatoric"], det["var_epistemic"])
+            va, ve = rc.variances(det["var_aleatoric"], det["var_epistemic"], det["boxes"])
             out.append({key: semantic[i], **det, "var_aleatoric": va, "var_epistemic": ve})
         return out
 
