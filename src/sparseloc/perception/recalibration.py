@@ -15,10 +15,10 @@ stored in the checkpoint, fix their size without touching the ranking:
   coordinates err differently: the traffic lights are tall, and their y edges err about twice as
   much (in variance) as their x edges while the network's variances say so only weakly. The box
   extent because the errors grow with it (σ ∝ extent, d ≈ 2) far more than the NIG variances
-  do: the shipped network's val split chose b = 0.00–0.10 and d = 1.35–1.95 (its variances
+  do: the shipped network's val split chose b = 0.02–0.10 and d = 1.35–1.95 (its variances
   carry little beyond the size). On its held-out set: a single map scored NLL 1.047 and ENCE
   23.5 % (floor 12.3 %), one per coordinate NLL 1.012 and 20.5 % (floor 11.1 %), one per
-  coordinate with the extent NLL 0.758 and 11.1 % (floor 14.2 %).
+  coordinate with the extent NLL 0.76 and 10.9 % (floor 14.5 %).
   The fit maximises the likelihood, not the ENCE itself: the ENCE is not a proper score — a
   constant σ puts every sample in one bin and scores ≈ 0 on the split it was fitted to — and an
   ENCE search drifts toward that (on the former network's val split it chose b = 0.2, the end of
@@ -90,9 +90,10 @@ class Recalibration:
             if vals.shape not in ((1,), (4,)):
                 raise ValueError(f"recalibration: {name} must be one number or 4 (one per box "
                                  f"coordinate), got {raw!r}")
-            if not (np.all(np.isfinite(vals)) and (name == "size_power" or np.all(vals > 0))):
-                raise ValueError(f"recalibration: {name} must be finite{'' if name == 'size_power' else ' and > 0'}, "
-                                 f"got {raw!r}")
+            positive = name != "size_power"           # an exponent may be any finite number
+            if not (np.all(np.isfinite(vals)) and (not positive or np.all(vals > 0))):
+                need = "finite and > 0" if positive else "finite"
+                raise ValueError(f"recalibration: {name} must be {need}, got {raw!r}")
             object.__setattr__(self, name, tuple(float(x) for x in np.broadcast_to(vals, (4,))))
 
     @property
