@@ -182,7 +182,6 @@ def test_variance_map_with_the_box_extent_recovers_a_known_law():
     # the extents of samples: width for x coordinates, height for y
     boxes = np.array([[0.0, 0.0, 4.0, 10.0], [5.0, 5.0, 5.2, 7.0]])
     np.testing.assert_allclose(box_extent(boxes), [[4.0, 10.0, 4.0, 10.0], [1.0, 2.0, 1.0, 2.0]])
-    np.testing.assert_allclose(box_extent(boxes, np.array([1, 2])), [10.0, 1.0])
     coord = np.tile(np.arange(4), n // 4)
     a4, b4, d4, _ = fit_variance_maps(err2, var, coord, size=size)
     for j in range(4):

@@ -52,22 +52,14 @@ SIZE_POWER = np.linspace(-1.0, 3.0, 81)
 COORD_AXIS = np.array([0, 1, 0, 1])
 
 
-def box_extent(boxes: np.ndarray | torch.Tensor, coord=None):
-    """Extent of boxes along each coordinate's axis, at least 1 px.
-
-    Args:
-        boxes: (N,4) x1y1x2y2 (numpy or torch).
-        coord: None → (N,4) (column c: width for c = 0, 2, height for c = 1, 3); (N,) ints →
-            (N,) the extent along coordinate ``coord[i]`` of box i.
-    """
+def box_extent(boxes: np.ndarray | torch.Tensor):
+    """(N,4) x1y1x2y2 boxes (numpy or torch) → (N,4) extent along each coordinate's axis, at
+    least 1 px: column c is the width for c = 0, 2 and the height for c = 1, 3."""
     if isinstance(boxes, torch.Tensor):
         wh = (boxes[:, 2:] - boxes[:, :2]).clamp(min=1.0)
         return wh[:, torch.as_tensor(COORD_AXIS, device=boxes.device)]
     b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
-    wh = np.maximum(b[:, 2:] - b[:, :2], 1.0)
-    if coord is None:
-        return wh[:, COORD_AXIS]
-    return wh[np.arange(len(b)), COORD_AXIS[np.asarray(coord, dtype=np.int64)]]
+    return np.maximum(b[:, 2:] - b[:, :2], 1.0)[:, COORD_AXIS]
 
 
 @dataclass(frozen=True)
