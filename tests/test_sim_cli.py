@@ -121,12 +121,15 @@ def test_drive_on_a_real_lanelet2_map(tmp_path):
 
 def test_perception_set_and_preview(tmp_path, drive):
     out = tmp_path / "bdd"
-    r = run("simulate", "perception", "--out", out, "--images", 10, "--seed", 2)
+    r = run("simulate", "perception", "--out", out, "--images", 10, "--seed", 2, "--images-per-city", 4)
     assert r.exit_code == 0, r.output
     train, val = Bdd100kSet(out, "train"), Bdd100kSet(out, "val")
     assert len(train) + len(val) == 10 and len(val) >= 1
     city = lambda name: name.split("-")[1]  # noqa: E731
     assert not {city(s.name) for s in train} & {city(s.name) for s in val}
+    # ceil(10 / 4) = 3 cities, each image from the one its name says
+    assert json.loads((out / "sparseloc_sim.json").read_text())["cities"] == 3
+    assert len({city(s.name) for s in train} | {city(s.name) for s in val}) == 3
     for ds in (train, val):
         lab = ds.load_drivable(0)
         assert set(np.unique(lab)) <= {0, 1, 2} and lab.shape == ds.load_image(0).shape[:2]

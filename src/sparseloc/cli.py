@@ -314,10 +314,12 @@ def simulate_drive_cmd(out, seed, length_km, map_path, fps, overwrite) -> None:
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder to write (new or empty).")
 @click.option("--images", default=2000, show_default=True, help="Number of images (train + val).")
 @click.option("--seed", default=0, show_default=True, help="Seed of the cities and drives.")
+@click.option("--images-per-city", default=50, show_default=True, type=click.IntRange(min=1),
+              help="Images drawn from each city's drive (fewer per city: more cities).")
 @click.option("--light-weight", default=3.0, show_default=True,
               help="Favour frames with traffic lights in view: probability ∝ 1 + W·lights (0 = uniform).")
 @click.option("--overwrite", is_flag=True, help="Replace an earlier simulation in --out.")
-def simulate_perception_cmd(out, images, seed, light_weight, overwrite) -> None:
+def simulate_perception_cmd(out, images, seed, images_per_city, light_weight, overwrite) -> None:
     """Render a BDD100K-layout perception set from many cities and random drives.
 
     \b
@@ -330,8 +332,8 @@ def simulate_perception_cmd(out, images, seed, light_weight, overwrite) -> None:
 
     if not light_weight >= 0:
         raise click.BadParameter(f"must be ≥ 0, got {light_weight}", param_hint="--light-weight")
-    m = simulate_perception_dataset(out, images=images, seed=seed, light_weight=light_weight,
-                                    overwrite=overwrite)
+    m = simulate_perception_dataset(out, images=images, seed=seed, images_per_city=images_per_city,
+                                    light_weight=light_weight, overwrite=overwrite)
     click.echo(f"wrote {m['images']['train']} train and {m['images']['val']} val images from "
                f"{m['cities']} cities to {out}")
 
