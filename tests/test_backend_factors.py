@@ -5,6 +5,7 @@ import pytest
 from sparseloc.backend.factors import (
     cauchy_whiten, lane_border_error, lane_border_factor, light_error, light_factor,
 )
+from gtsam.symbol_shorthand import X
 from sparseloc.geometry import PinholeCamera, pose, retract
 
 
@@ -92,26 +93,56 @@ def test_light_jacobian_matches_finite_differences(scene):
     assert f.error(v) == pytest.approx(0.5 * 9.0 * np.log1p(np.sum(w**2) / 9.0), rel=1e-9)
 
 
-def test_scaled_odometry_jacobians_match_finite_differences():
-    from sparseloc.backend.factors import scaled_odometry_error
+def test_wheel_odometry_jacobians_match_finite_differences():
+    from sparseloc.backend.factors import wheel_odometry_error
 
     rng = np.random.default_rng(3)
     for _ in range(5):
         A = pose(*rng.normal(size=3) * 10, yaw=rng.uniform(-3, 3), pitch=0.02, roll=-0.01)
         delta = pose(1.1, 0.05, 0.01, yaw=0.03, pitch=0.002).matrix()
         B = retract(A.compose(gtsam.Pose3(delta)), rng.normal(size=6) * 0.01)
-        s = 1.02
-        e, (Hp, Hn, Hs) = scaled_odometry_error(A, B, s, delta, jacobian=True)
-        Fp = fd_jacobian(lambda X: scaled_odometry_error(X, B, s, delta)[0], A)
-        Fn = fd_jacobian(lambda X: scaled_odometry_error(A, X, s, delta)[0], B)
+        s, b, dt = 1.02, 0.004, 0.2
+        err = lambda X, Y, s_, b_: wheel_odometry_error(X, Y, delta, s_, b_, dt)[0]  # noqa: E731
+        e, (Hp, Hn, Hs, Hb) = wheel_odometry_error(A, B, delta, s, b, dt, jacobian=True)
+        Fp = fd_jacobian(lambda X: err(X, B, s, b), A)
+        Fn = fd_jacobian(lambda X: err(A, X, s, b), B)
         h = 1e-6
-        Fs = (scaled_odometry_error(A, B, s + h, delta)[0] - scaled_odometry_error(A, B, s - h, delta)[0]) / (2 * h)
+        Fs = (err(A, B, s + h, b) - err(A, B, s - h, b)) / (2 * h)
+        Fb = (err(A, B, s, b + h) - err(A, B, s, b - h)) / (2 * h)
         np.testing.assert_allclose(Hp, Fp, atol=1e-6)
         np.testing.assert_allclose(Hn, Fn, atol=1e-6)
         np.testing.assert_allclose(Hs[:, 0], Fs, atol=1e-6)
-        # the exact measurement gives zero error at the true scale
-        B0 = A.compose(gtsam.Pose3(gtsam.Rot3(delta[:3, :3]), 1.02 * delta[:3, 3]))
-        np.testing.assert_allclose(scaled_odometry_error(A, B0, 1.02, delta)[0], 0, atol=1e-9)
+        np.testing.assert_allclose(Hb[:, 0], Fb, atol=1e-6)
+        # odometry that read 2 % long and turned 0.004 rad/s too far left, over 0.2 s: zero error
+        # at that scale and bias; the true step's yaw is the measured one minus b·dt
+        R_true = gtsam.Rot3(delta[:3, :3]).compose(gtsam.Rot3.Rz(-b * dt))
+        B0 = A.compose(gtsam.Pose3(R_true, s * delta[:3, 3]))
+        np.testing.assert_allclose(err(A, B0, s, b), 0, atol=1e-9)
+        assert np.linalg.norm(err(A, B0, s, 0.0)) == pytest.approx(b * dt, rel=1e-6)
+
+
+def test_wheel_odometry_factor_linearizes_with_its_optional_keys():
+    from sparseloc.backend.factors import wheel_odometry_error, wheel_odometry_factor
+
+    A, B = pose(0, 0, 0), pose(1.0, 0.1, 0.0, yaw=0.05)
+    delta = pose(1.05, 0.08, 0.0, yaw=0.06).matrix()
+    sig = np.array([0.01, 0.01, 0.02, 0.05, 0.05, 0.01])
+    v = gtsam.Values()
+    v.insert(X(0), A)
+    v.insert(X(1), B)
+    v.insert(gtsam.symbol("s", 0), 0.97)
+    v.insert(gtsam.symbol("b", 0), 0.01)
+    for ks, kb, s, b in ((None, None, 1.0, 0.0), (gtsam.symbol("s", 0), None, 0.97, 0.0),
+                         (None, gtsam.symbol("b", 0), 1.0, 0.01),
+                         (gtsam.symbol("s", 0), gtsam.symbol("b", 0), 0.97, 0.01)):
+        f = wheel_odometry_factor(X(0), X(1), delta, sig, key_scale=ks, key_bias=kb, dt=0.5)
+        e, H = wheel_odometry_error(A, B, delta, s, b, 0.5, jacobian=True)
+        assert f.error(v) == pytest.approx(0.5 * np.sum((e / sig) ** 2), rel=1e-9)
+        lin = f.linearize(v)
+        Ab, rhs = lin.jacobian()
+        want = np.hstack([H[0], H[1]] + ([H[2]] if ks is not None else []) + ([H[3]] if kb is not None else []))
+        np.testing.assert_allclose(Ab, want / sig[:, None], atol=1e-9)
+        np.testing.assert_allclose(rhs, -e / sig, atol=1e-9)
 
 
 def test_ground_error_is_height_and_tilt_and_its_jacobian_matches_finite_differences():

@@ -53,6 +53,25 @@ def test_the_odometry_scale_is_estimated(drive):
     assert off.metrics["mae"]["lon"] > res.metrics["mae"]["lon"]
 
 
+def test_the_odometry_yaw_rate_bias_is_estimated(drive):
+    """Odometry whose yaw rate reads 0.2 deg/s too far left: with the bias estimated its online
+    value comes out near that and the yaw error falls; without, it is not estimated (None)."""
+    from sparseloc.sim.odometry import OdometryModel, emulate_odometry
+
+    seq, hd, index = drive
+    bias = np.radians(0.2)
+    odo = emulate_odometry(seq.T_world_vehicle, seq.timestamps, OdometryModel(yaw_rate_bias=bias), seed=4)
+    biased = dataclasses.replace(seq, odometry=odo)
+    on = localize_sequence(biased, hd, OraclePerception(seq, index), dataclasses.replace(CFG, estimate_yaw_bias=True),
+                           progress=False)
+    off = localize_sequence(biased, hd, OraclePerception(seq, index), CFG, progress=False)
+    assert off.odometry_yaw_bias is None and on.odometry_yaw_bias.shape == (len(seq),)
+    assert on.odometry_yaw_bias[0] == 0.0
+    late = on.odometry_yaw_bias[len(seq) // 2:]
+    assert np.all(np.abs(late - bias) < 0.5 * bias), np.degrees(late)
+    assert on.metrics["mae"]["yaw"] < off.metrics["mae"]["yaw"]
+
+
 def test_recovers_after_a_perception_blackout(drive):
     seq, hd, index = drive
     res = localize_sequence(seq, hd, OraclePerception(seq, index), CFG, progress=False, blackout=(8.0, 11.0))
@@ -151,6 +170,7 @@ def test_localize_cli_metrics_agree_with_evo(drive, tmp_path):
     np.testing.assert_allclose(tab["t"], est.timestamps, atol=1e-6)
     assert (tab["sigma_y"] > 0).all() and (tab["border_points"] >= 0).all()
     assert np.all(np.abs(tab["odometry_scale"] - 1.0) < 0.05)
+    assert np.isnan(tab["odometry_yaw_bias"]).all()   # not estimated without --yaw-bias
     # --no-ground drops the road-surface factor: the same run as the API without it
     r = CliRunner().invoke(main, ["localize", "--sequence", str(seq.root), "--oracle", "--no-ground",
                                   "--out", str(tmp_path / "loc2")])

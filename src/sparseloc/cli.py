@@ -77,14 +77,20 @@ def map_info(map_path: str, as_json: bool, origin) -> None:
 @click.option("--no-ground", is_flag=True,
               help="Do not hold the body on the road plane of the map (use when the vehicle frame's "
                    "origin is not on the ground, or the map's heights are not surveyed).")
+@click.option("--yaw-bias", is_flag=True,
+              help="Also estimate the odometry's yaw-rate bias online (a gyro bias, unequal wheel "
+                   "radii); written to estimates.csv. Off by default: the simulated 0.02 deg/s "
+                   "bias is too small to gain from it.")
 @click.option("--seed", default=0, show_default=True, help="Seed of the oracle's errors and of the prior's noise.")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder for the results.")
-def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lights, no_ground, seed, out) -> None:
+def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lights, no_ground, yaw_bias, seed,
+                 out) -> None:
     """Localize a drive in a sparse HD map: the main job.
 
     \b
     Writes OUT/trajectory.tum (poses), OUT/estimates.csv (per frame: border points, lights,
-    sigmas of the 6x6 covariance, the online estimate of the wheel-odometry scale), and when
+    sigmas of the 6x6 covariance, the online estimates of the wheel-odometry scale and, with
+    --yaw-bias, of its yaw-rate bias in rad/s), and when
     the sequence has ground truth: OUT/groundtruth.tum,
     OUT/metrics.json (RMSE and MAE of lon, lat, z [m] and yaw, pitch, roll [deg]; frames;
     max_lat) and OUT/errors.png. A sequence without odometry gets it emulated from its
@@ -112,7 +118,8 @@ def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lig
         raise InputError(sequence, "no map.osm in the sequence: pass --map MAP.osm")
     hd = read_lanelet2(mp, seq.map_origin if map_path is None else None)
     index = MapIndex(hd)
-    cfg = LocalizerConfig(window=window, costmap=costmap.lower(), use_lights=not no_lights)
+    cfg = LocalizerConfig(window=window, costmap=costmap.lower(), use_lights=not no_lights,
+                          estimate_yaw_bias=yaw_bias)
     if no_ground:
         cfg = dataclasses.replace(cfg, ground_sigma=None)
     perception = (OraclePerception(seq, index, seed=seed) if oracle
@@ -314,7 +321,7 @@ def simulate_drive_cmd(out, seed, length_km, map_path, fps, overwrite) -> None:
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder to write (new or empty).")
 @click.option("--images", default=2000, show_default=True, help="Number of images (train + val).")
 @click.option("--seed", default=0, show_default=True, help="Seed of the cities and drives.")
-@click.option("--images-per-city", default=50, show_default=True, type=click.IntRange(min=1),
+@click.option("--images-per-city", default=200, show_default=True, type=click.IntRange(min=1),
               help="Images drawn from each city's drive (fewer per city: more cities).")
 @click.option("--light-weight", default=3.0, show_default=True,
               help="Favour frames with traffic lights in view: probability ∝ 1 + W·lights (0 = uniform).")

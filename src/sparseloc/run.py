@@ -87,6 +87,8 @@ class LocalizationResult:
     odometry_emulated: bool
     odometry_scale: np.ndarray | None = None   # (N,) the online estimate of the wheel-odometry
                                                # scale after each frame (None: not estimated)
+    odometry_yaw_bias: np.ndarray | None = None   # (N,) rad/s, the online estimate of its yaw-rate
+                                                  # bias after each frame (None: not estimated)
 
 
 def odometry_for(seq: Sequence, seed: int = 0) -> tuple[Odometry, OdometryModel, bool]:
@@ -199,8 +201,8 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
     # odometry steps by the frame they end at
     step_of = {round(float(t), 6): i for i, t in enumerate(odo.t_to)}
     N = len(seq)
-    out = {name: (np.zeros((N, 4, 4)), np.zeros((N, 6, 6)), np.zeros(N, int), np.zeros(N, int), np.ones(N))
-           for name in configs}
+    out = {name: (np.zeros((N, 4, 4)), np.zeros((N, 6, 6)), np.zeros(N, int), np.zeros(N, int), np.ones(N),
+                  np.zeros(N)) for name in configs}
     t0 = seq.timestamps[0]
     for k in tqdm(range(N), desc="localizing", unit="frame", disable=not progress):
         t = float(seq.timestamps[k])
@@ -219,13 +221,14 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
             except RuntimeError as e:   # GTSAM: indeterminate (singular) linear system
                 raise LocalizationError(f"{name}: the pose graph became singular at frame {k} "
                                         f"(t = {t:.2f} s): {str(e).strip().splitlines()[0]}") from None
-            poses, covs, npts, nl, scale = out[name]
+            poses, covs, npts, nl, scale, yaw_bias = out[name]
             poses[k], covs[k], npts[k], nl[k] = est.pose, est.covariance, est.border_points, est.lights
-            scale[k] = loc.scale
+            scale[k], yaw_bias[k] = loc.scale, loc.yaw_bias
     return {name: LocalizationResult(seq.timestamps.copy(), poses, covs, npts, nl,
                                      trajectory_metrics(seq.T_world_vehicle, poses), emulated,
-                                     scale if configs[name].estimate_scale else None)
-            for name, (poses, covs, npts, nl, scale) in out.items()}
+                                     scale if configs[name].estimate_scale else None,
+                                     yaw_bias if configs[name].estimate_yaw_bias else None)
+            for name, (poses, covs, npts, nl, scale, yaw_bias) in out.items()}
 
 
 def write_results(out: Path, seq: Sequence, res: LocalizationResult, extra: dict | None = None) -> dict:
@@ -234,10 +237,13 @@ def write_results(out: Path, seq: Sequence, res: LocalizationResult, extra: dict
     out.mkdir(parents=True, exist_ok=True)
     write_tum(out / "trajectory.tum", res.timestamps, res.poses)
     sig = np.sqrt(np.clip(np.diagonal(res.covariances, axis1=1, axis2=2), 0, None))
-    scale = res.odometry_scale if res.odometry_scale is not None else np.full(len(res.timestamps), np.nan)
-    rows = ["t,border_points,lights,sigma_roll,sigma_pitch,sigma_yaw,sigma_x,sigma_y,sigma_z,odometry_scale"]
-    rows += [f"{float(t):.6f},{a},{b}," + ",".join(f"{v:.6g}" for v in s) + f",{c:.6g}"
-             for t, a, b, s, c in zip(res.timestamps, res.border_points, res.lights, sig, scale)]
+    nan = np.full(len(res.timestamps), np.nan)
+    scale = res.odometry_scale if res.odometry_scale is not None else nan
+    yaw_bias = res.odometry_yaw_bias if res.odometry_yaw_bias is not None else nan
+    rows = ["t,border_points,lights,sigma_roll,sigma_pitch,sigma_yaw,sigma_x,sigma_y,sigma_z,odometry_scale,"
+            "odometry_yaw_bias"]
+    rows += [f"{float(t):.6f},{a},{b}," + ",".join(f"{v:.6g}" for v in s) + f",{c:.6g},{d:.6g}"
+             for t, a, b, s, c, d in zip(res.timestamps, res.border_points, res.lights, sig, scale, yaw_bias)]
     (out / "estimates.csv").write_text("\n".join(rows) + "\n")
     metrics = dict(res.metrics or {})
     if seq.T_world_vehicle is not None:

@@ -8,7 +8,8 @@
   jump.
 * Traffic lights: pixel error between an associated detection centre and the reprojected map
   light, whitened by the detection's predicted centre variance, under GTSAM's Cauchy kernel.
-* Odometry: GTSAM's ``BetweenFactorPose3``.
+* Odometry: GTSAM's ``BetweenFactorPose3``, or with the wheel-odometry scale and yaw-rate bias
+  estimated (:func:`wheel_odometry_factor`).
 * Road surface (beyond the paper): the vehicle origin (rear axle, on the ground) lies on the road
   plane fitted to the nearby map borders, and the body is level with it up to its pitch and roll
   on the suspension.
@@ -159,15 +160,19 @@ def odometry_factor(key_from: int, key_to: int, delta: np.ndarray, sigma: np.nda
                                     gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, dtype=float)))
 
 
-def scaled_odometry_error(T_prev: gtsam.Pose3, T_next: gtsam.Pose3, scale: float, delta: np.ndarray,
-                          jacobian: bool = False):
-    """Error (6,) ``Log(M(s)⁻¹ · T_prev⁻¹ · T_next)`` of an odometry step whose translation is
-    scaled by the unknown wheel-odometry scale s, ``M(s) = (R_meas, s · t_meas)``, and its
-    Jacobians w.r.t. T_prev (6,6), T_next (6,6) and s (6,1) (right perturbations).
+def wheel_odometry_error(T_prev: gtsam.Pose3, T_next: gtsam.Pose3, delta: np.ndarray,
+                         scale: float = 1.0, yaw_bias: float = 0.0, dt: float = 0.0,
+                         jacobian: bool = False):
+    """Error (6,) ``Log(M⁻¹ · T_prev⁻¹ · T_next)`` of an odometry step corrected for the two
+    systematic errors of wheel odometry: the translation scaled by the scale s (tyre radius) and
+    the rotation rid of a yaw-rate bias b (rad/s) over the step's ``dt`` s,
+    ``M = (R_meas · Rz(−b·dt), s · t_meas)``. Jacobians w.r.t. T_prev (6,6), T_next (6,6)
+    (right perturbations), s (6,1) and b (6,1).
     """
-    R = delta[:3, :3]
-    t = delta[:3, 3]
-    M = gtsam.Pose3(gtsam.Rot3(R), scale * t)
+    R = np.asarray(delta, dtype=float)[:3, :3]
+    t = np.asarray(delta, dtype=float)[:3, 3]
+    Rc = gtsam.Rot3(R).compose(gtsam.Rot3.Rz(-yaw_bias * dt))
+    M = gtsam.Pose3(Rc, scale * t)
     D = T_prev.between(T_next)
     E = M.between(D)
     e = gtsam.Pose3.Logmap(E)
@@ -176,22 +181,36 @@ def scaled_odometry_error(T_prev: gtsam.Pose3, T_next: gtsam.Pose3, scale: float
     J = gtsam.Pose3.LogmapDerivative(E)          # d Log(E · Exp(δ)) / dδ at δ = 0
     H_next = J
     H_prev = -J @ D.inverse().AdjointMap()
-    H_s = -(J @ E.inverse().AdjointMap() @ np.concatenate([np.zeros(3), R.T @ t]))[:, None]
-    return e, (H_prev, H_next, H_s)
+    # M(s + δ) = M · Exp([0, Rcᵀ t δ]) and M(b + δ) = M · Exp([0, 0, −dt δ, 0]); E = M⁻¹ D
+    # then moves by Exp(−ξ) on the left, i.e. by −Ad(E⁻¹) ξ on the right
+    Ad = J @ E.inverse().AdjointMap()
+    H_s = -(Ad @ np.concatenate([np.zeros(3), Rc.matrix().T @ t]))[:, None]
+    H_b = (Ad @ np.array([0.0, 0.0, dt, 0.0, 0.0, 0.0]))[:, None]
+    return e, (H_prev, H_next, H_s, H_b)
 
 
-def scaled_odometry_factor(key_prev: int, key_next: int, key_scale: int, delta: np.ndarray,
-                           sigma: np.ndarray) -> gtsam.CustomFactor:
-    """Odometry between two poses with the wheel-odometry scale as a third (scalar) variable."""
+def wheel_odometry_factor(key_prev: int, key_next: int, delta: np.ndarray, sigma: np.ndarray, *,
+                          key_scale: int | None = None, key_bias: int | None = None,
+                          dt: float = 0.0) -> gtsam.CustomFactor:
+    """Odometry between two poses with the wheel-odometry scale and/or yaw-rate bias as extra
+    scalar variables (None: not estimated, s = 1 and b = 0)."""
     d = np.asarray(delta, dtype=float).copy()
     model = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, dtype=float))
+    keys = [key_prev, key_next] + [k for k in (key_scale, key_bias) if k is not None]
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
-        k0, k1, ks = this.keys()
-        e, H = scaled_odometry_error(values.atPose3(k0), values.atPose3(k1), values.atDouble(ks), d,
-                                     jacobian=jacobians is not None)
+        s = values.atDouble(key_scale) if key_scale is not None else 1.0
+        b = values.atDouble(key_bias) if key_bias is not None else 0.0
+        e, H = wheel_odometry_error(values.atPose3(key_prev), values.atPose3(key_next), d, s, b, dt,
+                                    jacobian=jacobians is not None)
         if jacobians is not None:
-            jacobians[0], jacobians[1], jacobians[2] = H
+            jacobians[0], jacobians[1] = H[0], H[1]
+            i = 2
+            if key_scale is not None:
+                jacobians[i] = H[2]
+                i += 1
+            if key_bias is not None:
+                jacobians[i] = H[3]
         return e
 
-    return gtsam.CustomFactor(model, [key_prev, key_next, key_scale], error)
+    return gtsam.CustomFactor(model, keys, error)

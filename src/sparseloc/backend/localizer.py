@@ -27,7 +27,7 @@ from .factors import (
     lane_border_factor,
     light_factor,
     odometry_factor,
-    scaled_odometry_factor,
+    wheel_odometry_factor,
 )
 
 # Standard deviations of a prior pose as a GNSS receiver gives it: [roll, pitch, yaw] rad, [x, y, z] m.
@@ -39,6 +39,7 @@ def X(i: int) -> int:
 
 
 S = gtsam.symbol("s", 0)   # the wheel-odometry scale
+B = gtsam.symbol("b", 0)   # the wheel-odometry yaw-rate bias (rad/s)
 
 
 @dataclass(frozen=True)
@@ -86,6 +87,12 @@ class LocalizerConfig:
                                      # to 0.955 (truth 0.985) on tuning drive 12; the lon drift then
                                      # turned into a lane jump at the first junction (network D+
                                      # MAE lat 1.38 m; 0.02: 0.09 m; drive 11 and oracle unchanged)
+    estimate_yaw_bias: bool = False  # estimate the odometry's yaw-rate bias (rad/s) online: a
+                                     # 0.2 deg/s bias comes out at 0.19-0.22 deg/s (0.3 km, oracle;
+                                     # yaw MAE 0.44 -> 0.12 deg). Off: with the simulator's 0.02 deg/s
+                                     # the tuning drives' MAE yaw went 0.236 -> 0.289 (11) and 0.257
+                                     # -> 0.231 deg (12), network D+
+    yaw_bias_prior_sigma: float = float(np.radians(0.1))   # prior on it around 0, rad/s
     missing_odometry_sigma: tuple[float, ...] = (0.05, 0.05, 0.3, 5.0, 2.0, 0.5)
     ground_sigma: tuple[float, float, float] | None = (np.radians(0.6), np.radians(0.6), 0.05)
                                      # road-surface factor (beyond the paper): [pitch rad, roll rad,
@@ -175,6 +182,8 @@ class Localizer:
         self._last_pose = as_pose3(T)
         self._pending_first = True
         self.scale = 1.0     # the current estimate of the wheel-odometry scale (1: not estimated)
+        self.yaw_bias = 0.0  # ... and of its yaw-rate bias, rad/s (0: not estimated)
+        self._last_t: float | None = None
 
     @property
     def initialized(self) -> bool:
@@ -206,6 +215,9 @@ class Localizer:
             if cfg.estimate_scale:
                 values.insert(S, 1.0)
                 graph.add(gtsam.PriorFactorDouble(S, 1.0, gtsam.noiseModel.Isotropic.Sigma(1, cfg.scale_prior_sigma)))
+            if cfg.estimate_yaw_bias:
+                values.insert(B, 0.0)
+                graph.add(gtsam.PriorFactorDouble(B, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, cfg.yaw_bias_prior_sigma)))
             self._pending_first = False
         else:
             if odometry is not None:
@@ -217,11 +229,15 @@ class Localizer:
             else:
                 delta = np.eye(4)
                 sig = np.asarray(cfg.missing_odometry_sigma, dtype=float)
-            if cfg.estimate_scale and odometry is not None:
-                graph.add(scaled_odometry_factor(X(k - 1), X(k), S, delta, sig))
-                scaled = delta.copy()
-                scaled[:3, 3] *= self.scale
-                guess = self._last_pose.compose(as_pose3(scaled))
+            if (cfg.estimate_scale or cfg.estimate_yaw_bias) and odometry is not None:
+                dt = float(timestamp - self._last_t) if self._last_t is not None else 0.0
+                graph.add(wheel_odometry_factor(X(k - 1), X(k), delta, sig, dt=dt,
+                                                key_scale=S if cfg.estimate_scale else None,
+                                                key_bias=B if cfg.estimate_yaw_bias else None))
+                corrected = delta.copy()
+                corrected[:3, 3] *= self.scale
+                corrected[:3, :3] = corrected[:3, :3] @ gtsam.Rot3.Rz(-self.yaw_bias * dt).matrix()
+                guess = self._last_pose.compose(as_pose3(corrected))
             else:
                 graph.add(odometry_factor(X(k - 1), X(k), delta, sig))
                 guess = self._last_pose.compose(as_pose3(delta))
@@ -229,6 +245,8 @@ class Localizer:
         stamps.insert((X(k), float(k)))
         if cfg.estimate_scale:
             stamps.insert((S, float(k)))   # the scale stays in the window
+        if cfg.estimate_yaw_bias:
+            stamps.insert((B, float(k)))
 
         ground_f = road_surface_factor(self.index, cfg, X(k), guess)
         if ground_f is not None:
@@ -257,6 +275,9 @@ class Localizer:
         self._last_pose = T
         if cfg.estimate_scale:
             self.scale = float(est.atDouble(S))
+        if cfg.estimate_yaw_bias:
+            self.yaw_bias = float(est.atDouble(B))
+        self._last_t = float(timestamp)
         return PoseEstimate(float(timestamp), T.matrix(), np.asarray(cov), n_pts, n_lights, float(cost))
 
     def _perception_factors(self, k: int, guess: gtsam.Pose3, perception: PerceptionOutput):

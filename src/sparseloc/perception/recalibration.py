@@ -15,11 +15,10 @@ stored in the checkpoint, fix their size without touching the ranking:
   coordinates err differently: the traffic lights are tall, and their y edges err about twice as
   much (in variance) as their x edges while the network's variances say so only weakly. The box
   extent because the errors grow with it (σ ∝ extent, d ≈ 2) far more than the NIG variances
-  do: the val splits chose b = 0.02–0.10 and d = 1.35–1.95 (the variances carry little beyond
-  the size). On the held-out set of the network trained on 8 cities: a single map scored NLL
-  1.047 and ENCE 23.5 % (floor 12.3 %), one per coordinate NLL 1.012 and 20.5 % (floor 11.1 %),
-  one per coordinate with the extent NLL 0.76 and 10.9 % (floor 14.5 %); the shipped network
-  (32 cities) with the extent 9.7 % (floor 19.4 %).
+  do: the shipped network's val split chose b = 0.02–0.10 and d = 1.35–1.95 (its variances
+  carry little beyond the size). On its held-out set: a single map scored NLL 1.047 and ENCE
+  23.5 % (floor 12.3 %), one per coordinate NLL 1.012 and 20.5 % (floor 11.1 %), one per
+  coordinate with the extent NLL 0.76 and 10.9 % (floor 14.5 %).
   The fit maximises the likelihood, not the ENCE itself: the ENCE is not a proper score — a
   constant σ puts every sample in one bin and scores ≈ 0 on the split it was fitted to — and an
   ENCE search drifts toward that (on the former network's val split it chose b = 0.2, the end of

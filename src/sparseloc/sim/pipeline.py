@@ -170,7 +170,7 @@ PERCEPTION_CITY = CityConfig(blocks_x=4, blocks_y=4, light_prob_x=1.0, light_pro
 
 
 def simulate_perception_dataset(out: str | Path, *, images: int = 2000, seed: int = 0,
-                                val_fraction: float = 0.2, images_per_city: int = 50,
+                                val_fraction: float = 0.2, images_per_city: int = 200,
                                 light_weight: float = 3.0,
                                 camera: CameraConfig = CameraConfig(), overwrite: bool = False,
                                 progress: bool = True) -> dict:
