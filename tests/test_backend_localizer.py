@@ -72,6 +72,20 @@ def test_the_odometry_yaw_rate_bias_is_estimated(drive):
     assert on.metrics["mae"]["yaw"] < off.metrics["mae"]["yaw"]
 
 
+def test_lights_beyond_the_light_range_are_not_used(drive):
+    seq, hd, index = drive
+    near = localize_sequence(seq, hd, OraclePerception(seq, index), dataclasses.replace(CFG, light_range=1.0),
+                             progress=False)
+    assert near.lights.max() == 0
+    far = localize_sequence(seq, hd, OraclePerception(seq, index), CFG, progress=False)
+    if far.lights.max() == 0:
+        pytest.skip("this short drive passes no traffic light")
+    # a light is used only while it is within the range of the pose estimate
+    d = np.array([min((np.linalg.norm(t.center[:2] - seq.T_world_vehicle[k][:2, 3]) for t in hd.traffic_lights.values()),
+                      default=np.inf) for k in range(len(seq))])
+    assert np.all(d[far.lights > 0] < CFG.light_range + 5.0)
+
+
 def test_recovers_after_a_perception_blackout(drive):
     seq, hd, index = drive
     res = localize_sequence(seq, hd, OraclePerception(seq, index), CFG, progress=False, blackout=(8.0, 11.0))

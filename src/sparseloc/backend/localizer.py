@@ -74,7 +74,11 @@ class LocalizerConfig:
                                      # MAE lat 0.50 / 0.40 / 0.37 m, lon 0.76 / 0.57 / 0.51 m at 5 / 3 / 2
     single_frame_effective_points: float = 10.0   # the same for one image alone (Table I): there
                                      # the prior is the only other information
-    light_range: float = 80.0        # m
+    light_range: float = 80.0        # m: lights farther away are not used. 50 m (the paper's
+                                     # detection range) helped D+ on tuning drive 11 (five starts,
+                                     # MAE lon 0.26-0.33 -> 0.19-0.22 m) but the oracle lost the
+                                     # lane at 65 m (drive 11, 2 of 3 starts) and at 50 m (the
+                                     # held-out drive), never at 80 m
     light_cauchy_k: float = 3.0
     matcher: MatcherConfig = field(default_factory=MatcherConfig)
     use_lights: bool = True
@@ -291,6 +295,7 @@ class Localizer:
         lane_f, n_pts = None, 0
         cam_xy = self.camera.T_world_camera(guess.matrix())[:2, 3]
         pts = vis.points[np.linalg.norm(vis.points[:, :2] - cam_xy, axis=1) <= cfg.border_range]
+        lights = tuple(t for t in vis.lights if np.linalg.norm(t.center[:2] - cam_xy) <= cfg.light_range)
         if len(pts) and cfg.occlusion_px > 0:
             pts = pts[self._on_road(pts, guess, perception, cfg.occlusion_px)]
         if len(pts):
@@ -302,8 +307,8 @@ class Localizer:
                 n_pts = len(pts)
         light_fs = []
         if cfg.use_lights:   # every frame, so that tracks age and end when lights are passed
-            assoc = self.matcher.associate(guess.matrix(), self.camera, vis.lights, perception.detections)
-            by_id = {t.id: t for t in vis.lights}
+            assoc = self.matcher.associate(guess.matrix(), self.camera, lights, perception.detections)
+            by_id = {t.id: t for t in lights}
             for a in assoc:
                 light_fs.append(light_factor(X(k), by_id[a.light_id].center, a.center, a.center_var,
                                              self.camera, cfg.light_cauchy_k))
