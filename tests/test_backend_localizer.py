@@ -194,6 +194,15 @@ def test_localize_cli_metrics_agree_with_evo(drive, tmp_path):
                             progress=False)
     assert m2["mae"]["z"] == pytest.approx(api.metrics["mae"]["z"], rel=1e-6)
     assert m2["mae"]["z"] != pytest.approx(m["mae"]["z"], rel=1e-3)
+    # --yaw-bias estimates the odometry's yaw-rate bias: the API's value lands in estimates.csv
+    r = CliRunner().invoke(main, ["localize", "--sequence", str(seq.root), "--oracle", "--yaw-bias",
+                                  "--out", str(tmp_path / "loc3")])
+    assert r.exit_code == 0, r.output
+    tab3 = np.genfromtxt(tmp_path / "loc3" / "estimates.csv", delimiter=",", names=True)
+    api = localize_sequence(seq, hd, OraclePerception(seq, index), LocalizerConfig(estimate_yaw_bias=True),
+                            progress=False)
+    np.testing.assert_allclose(tab3["odometry_yaw_bias"], api.odometry_yaw_bias, rtol=1e-5, atol=1e-12)
+    assert np.all(np.abs(tab3["odometry_yaw_bias"]) < np.radians(0.5))
 
 
 def test_localize_cli_bad_inputs(drive, tmp_path):
