@@ -160,6 +160,14 @@ def odometry_factor(key_from: int, key_to: int, delta: np.ndarray, sigma: np.nda
                                     gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, dtype=float)))
 
 
+def corrected_odometry(delta: np.ndarray, scale: float = 1.0, yaw_bias: float = 0.0,
+                       dt: float = 0.0) -> gtsam.Pose3:
+    """The measured step (4,4) rid of the wheel odometry's systematic errors:
+    ``M = (R_meas · Rz(−b·dt), s · t_meas)``, scale s, yaw-rate bias b (rad/s) over ``dt`` s."""
+    d = np.asarray(delta, dtype=float)
+    return gtsam.Pose3(gtsam.Rot3(d[:3, :3]).compose(gtsam.Rot3.Rz(-yaw_bias * dt)), scale * d[:3, 3])
+
+
 def wheel_odometry_error(T_prev: gtsam.Pose3, T_next: gtsam.Pose3, delta: np.ndarray,
                          scale: float = 1.0, yaw_bias: float = 0.0, dt: float = 0.0,
                          jacobian: bool = False):
@@ -169,10 +177,8 @@ def wheel_odometry_error(T_prev: gtsam.Pose3, T_next: gtsam.Pose3, delta: np.nda
     ``M = (R_meas · Rz(−b·dt), s · t_meas)``. Jacobians w.r.t. T_prev (6,6), T_next (6,6)
     (right perturbations), s (6,1) and b (6,1).
     """
-    R = np.asarray(delta, dtype=float)[:3, :3]
     t = np.asarray(delta, dtype=float)[:3, 3]
-    Rc = gtsam.Rot3(R).compose(gtsam.Rot3.Rz(-yaw_bias * dt))
-    M = gtsam.Pose3(Rc, scale * t)
+    M = corrected_odometry(delta, scale, yaw_bias, dt)
     D = T_prev.between(T_next)
     E = M.between(D)
     e = gtsam.Pose3.Logmap(E)
@@ -181,10 +187,10 @@ def wheel_odometry_error(T_prev: gtsam.Pose3, T_next: gtsam.Pose3, delta: np.nda
     J = gtsam.Pose3.LogmapDerivative(E)          # d Log(E · Exp(δ)) / dδ at δ = 0
     H_next = J
     H_prev = -J @ D.inverse().AdjointMap()
-    # M(s + δ) = M · Exp([0, Rcᵀ t δ]) and M(b + δ) = M · Exp([0, 0, −dt δ, 0]); E = M⁻¹ D
+    # M(s + δ) = M · Exp([0, R_Mᵀ t δ]) and M(b + δ) = M · Exp([0, 0, −dt δ, 0]); E = M⁻¹ D
     # then moves by Exp(−ξ) on the left, i.e. by −Ad(E⁻¹) ξ on the right
     Ad = J @ E.inverse().AdjointMap()
-    H_s = -(Ad @ np.concatenate([np.zeros(3), Rc.matrix().T @ t]))[:, None]
+    H_s = -(Ad @ np.concatenate([np.zeros(3), M.rotation().matrix().T @ t]))[:, None]
     H_b = (Ad @ np.array([0.0, 0.0, dt, 0.0, 0.0, 0.0]))[:, None]
     return e, (H_prev, H_next, H_s, H_b)
 

@@ -22,6 +22,7 @@ from ..maps import HdMap, MapIndex
 from ..matching import LightMatcher, MatcherConfig
 from ..perception import PerceptionOutput
 from .factors import (
+    corrected_odometry,
     ground_factor,
     lane_border_error,
     lane_border_factor,
@@ -238,10 +239,7 @@ class Localizer:
                 graph.add(wheel_odometry_factor(X(k - 1), X(k), delta, sig, dt=dt,
                                                 key_scale=S if cfg.estimate_scale else None,
                                                 key_bias=B if cfg.estimate_yaw_bias else None))
-                corrected = delta.copy()
-                corrected[:3, 3] *= self.scale
-                corrected[:3, :3] = corrected[:3, :3] @ gtsam.Rot3.Rz(-self.yaw_bias * dt).matrix()
-                guess = self._last_pose.compose(as_pose3(corrected))
+                guess = self._last_pose.compose(corrected_odometry(delta, self.scale, self.yaw_bias, dt))
             else:
                 graph.add(odometry_factor(X(k - 1), X(k), delta, sig))
                 guess = self._last_pose.compose(as_pose3(delta))
