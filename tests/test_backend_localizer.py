@@ -307,3 +307,51 @@ def test_single_image_with_the_road_plane_pins_height_and_pitch(drive):
     T2, _, _ = localize_single_frame(index, seq.camera, per, T_gt @ D[-1],
                                      dataclasses.replace(CFG, ground_sigma=None), prior_sigma=prior)
     assert np.allclose(T1, T2)
+
+
+def test_an_unusable_frame_stops_the_run_after_writing_the_frames_before_or_is_skipped(drive, tmp_path):
+    import json
+    import shutil
+
+    from click.testing import CliRunner
+
+    from sparseloc.cli import main
+    from sparseloc.evaluation import read_tum
+
+    seq, hd, index = drive
+    bad = 30
+    copy = tmp_path / "bad"
+    shutil.copytree(seq.root, copy)
+    label = copy / "groundtruth" / "drivable" / f"{bad:06d}.png"
+    label.write_bytes(b"not a png")
+    # without --skip-bad-frames: a clear error naming the file, and frames 0..29 written
+    out = tmp_path / "stopped"
+    r = CliRunner().invoke(main, ["localize", "--sequence", str(copy), "--oracle", "--out", str(out)])
+    assert r.exit_code == 2 and "Traceback" not in r.output
+    assert str(label) in r.output and f"frame {bad}" in r.output and "--skip-bad-frames" in r.output
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["frames"] == bad and m["stopped_at_frame"] == bad and str(label) in m["error"]
+    t, poses = read_tum(out / "trajectory.tum")
+    assert len(t) == bad and len(read_tum(out / "groundtruth.tum")[0]) == bad
+    # they are the frames an intact run computes (the run is deterministic up to the bad frame)
+    full = localize_sequence(seq, hd, OraclePerception(seq, index), LocalizerConfig(), progress=False)
+    np.testing.assert_allclose(poses, full.poses[:bad], atol=1e-6)
+    # with it: the frame is localized by odometry alone, named in a warning and in metrics.json
+    out = tmp_path / "skipped"
+    r = CliRunner().invoke(main, ["localize", "--sequence", str(copy), "--oracle", "--skip-bad-frames",
+                                  "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert f"frame {bad} skipped" in r.output and str(label) in r.output
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["frames"] == len(seq) and m["skipped_frames"] == [bad] and m["mae"]["lat"] < 0.3
+    rows = (out / "estimates.csv").read_text().splitlines()[1:]
+    assert rows[bad].split(",")[1] == "0" and int(rows[bad - 1].split(",")[1]) > 0
+    t, poses = read_tum(out / "trajectory.tum")
+    assert len(t) == len(seq) and np.all(np.isfinite(poses))
+    np.testing.assert_allclose(poses[:bad], full.poses[:bad], atol=1e-6)
+    # an unusable first frame leaves nothing to write
+    first = copy / "groundtruth" / "drivable" / f"{0:06d}.png"
+    first.write_bytes(b"")
+    out = tmp_path / "first"
+    r = CliRunner().invoke(main, ["localize", "--sequence", str(copy), "--oracle", "--out", str(out)])
+    assert r.exit_code == 2 and str(first) in r.output and not out.exists()

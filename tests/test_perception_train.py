@@ -264,7 +264,8 @@ def test_predict_scales_boxes_and_variances(runs):
     (np.zeros((H, W), np.uint8), "list"),
     ([np.zeros((H, W), np.uint8)], "image 0"),
     ([np.zeros((H, W, 3), np.float32)], "uint8"),
-    (["not an image"], "image 0"),
+    (["missing.jpg"], r"^missing\.jpg: image file not found$"),   # one file: its name says which
+    (["missing.jpg", "other.jpg"], r"^missing\.jpg: image file not found \(image 0\)$"),
     (torch.full((1, 3, H, W), float("nan")), "NaN"),
     (torch.zeros(1, 4, H, W), r"\(B,3,H,W\)"),
 ])

@@ -9,7 +9,7 @@ import sys
 import click
 
 from . import __version__
-from .errors import InputError, LocalizationError
+from .errors import FrameError, InputError, LocalizationError
 
 
 class _Group(click.Group):
@@ -81,10 +81,14 @@ def map_info(map_path: str, as_json: bool, origin) -> None:
               help="Also estimate the odometry's yaw-rate bias online (a gyro bias, unequal wheel "
                    "radii); written to estimates.csv. Off by default: the simulated 0.02 deg/s "
                    "bias is too small to gain from it.")
+@click.option("--skip-bad-frames", is_flag=True,
+              help="Localize a frame whose image is unusable (corrupt, missing, another size) by "
+                   "odometry alone, with a warning, and list it in metrics.json (skipped_frames). "
+                   "Without it the run stops there, after writing the results of the frames before.")
 @click.option("--seed", default=0, show_default=True, help="Seed of the oracle's errors and of the prior's noise.")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder for the results.")
-def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lights, no_ground, yaw_bias, seed,
-                 out) -> None:
+def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lights, no_ground, yaw_bias,
+                 skip_bad_frames, seed, out) -> None:
     """Localize a drive in a sparse HD map: the main job.
 
     \b
@@ -124,17 +128,32 @@ def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lig
         cfg = dataclasses.replace(cfg, ground_sigma=None)
     perception = (OraclePerception(seq, index, seed=seed) if oracle
                   else NetworkPerception(checkpoint, camera_hw=(seq.camera.height, seq.camera.width)))
-    res = localize_sequence(seq, hd, perception, cfg, seed=seed, index=index)
+    extra = {"costmap": costmap.lower(), "window": window, "perception": "oracle" if oracle else str(checkpoint)}
+    try:
+        res = localize_sequence(seq, hd, perception, cfg, seed=seed, index=index,
+                                skip_bad_frames=skip_bad_frames)
+    except (FrameError, LocalizationError) as e:
+        if not e.partial:
+            raise
+        k = len(e.partial["estimate"].timestamps)
+        write_results(Path(out), seq, e.partial["estimate"], {**extra, "stopped_at_frame": k, "error": str(e)})
+        hint = ("; rerun with --skip-bad-frames to localize through unusable images by odometry alone"
+                if isinstance(e, FrameError) else "")
+        msg = f"{e}; stopped at frame {k}, the results of frames 0-{k - 1} are in {out}{hint}"
+        raise (InputError(None, msg) if isinstance(e, FrameError) else LocalizationError(msg)) from None
     if res.odometry_emulated:
         click.echo("the sequence has no odometry: emulated it from the ground-truth poses "
                    "(velocity motion model, default noise)", err=True)
-    m = write_results(Path(out), seq, res, {"costmap": costmap.lower(), "window": window,
-                                            "perception": "oracle" if oracle else str(checkpoint)})
+    m = write_results(Path(out), seq, res, extra)
     if "mae" in m:
         mae = m["mae"]
         click.echo(f"{m['frames']} frames  MAE lon {mae['lon']:.3f} m  lat {mae['lat']:.3f} m  "
                    f"z {mae['z']:.3f} m  yaw {mae['yaw']:.3f} deg  pitch {mae['pitch']:.3f} deg  "
                    f"roll {mae['roll']:.3f} deg  (max |lat| {m['max_lat']:.2f} m)")
+    if res.skipped_frames:
+        ks = ", ".join(str(k) for k in res.skipped_frames[:10]) + (" …" if len(res.skipped_frames) > 10 else "")
+        click.echo(f"{len(res.skipped_frames)} frame(s) with unusable input localized by odometry alone: {ks}",
+                   err=True)
     click.echo(f"results in {out}")
 
 

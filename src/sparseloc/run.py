@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Mapping
@@ -22,7 +23,7 @@ from tqdm import tqdm
 from .backend.localizer import DEFAULT_PRIOR_SIGMA, Localizer, LocalizerConfig, localize_single_frame
 from .datasets import read_odometry_model
 from .datasets.sequence import Odometry, Sequence
-from .errors import InputError, LocalizationError
+from .errors import FrameError, InputError, LocalizationError
 from .evaluation import trajectory_metrics, write_tum
 from .evaluation.metrics import errors_along
 from .evaluation.plots import plot_errors_along
@@ -89,6 +90,7 @@ class LocalizationResult:
                                                # scale after each frame (None: not estimated)
     odometry_yaw_bias: np.ndarray | None = None   # (N,) rad/s, the online estimate of its yaw-rate
                                                   # bias after each frame (None: not estimated)
+    skipped_frames: tuple[int, ...] = ()   # frames whose input was unusable (localized by odometry)
 
 
 def odometry_for(seq: Sequence, seed: int = 0) -> tuple[Odometry, OdometryModel, bool]:
@@ -149,7 +151,7 @@ def localize_sequence(seq: Sequence, hd, perception: Callable[[int, Path], Perce
                       config: LocalizerConfig = LocalizerConfig(), *, seed: int = 0,
                       init_noise: np.ndarray | None = None, progress: bool = True,
                       blackout: tuple[float, float] | None = None,
-                      index: MapIndex | None = None) -> LocalizationResult:
+                      index: MapIndex | None = None, skip_bad_frames: bool = False) -> LocalizationResult:
     """Localize every frame of ``seq`` in ``hd``.
 
     Args:
@@ -159,10 +161,19 @@ def localize_sequence(seq: Sequence, hd, perception: Callable[[int, Path], Perce
         blackout: (start, end) seconds from the first frame without perception (a test of
             recovery).
         index: a MapIndex of ``hd`` already built (else one is built).
+        skip_bad_frames: a frame whose perception input is unusable (``InputError``: corrupt or
+            missing image, wrong size) is localized by odometry alone, with a warning on stderr,
+            and listed in ``skipped_frames``; without it the run stops there.
+    Raises:
+        FrameError: a frame's input is unusable (without ``skip_bad_frames``).
+        LocalizationError: the pose graph became singular.
+        Both carry ``partial``: ``{"estimate": LocalizationResult}`` of the frames before that
+        one (None at frame 0).
     """
     return localize_sequence_multi(seq, hd, perception, {"estimate": config}, seed=seed,
                                    init_noise=init_noise, progress=progress, blackout=blackout,
-                                   index=index)["estimate"]
+                                   index=index, skip_bad_frames=skip_bad_frames)["estimate"]
+
 
 
 def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path], PerceptionOutput] | None,
@@ -171,7 +182,8 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
                             blackout: tuple[float, float] | None = None,
                             index: MapIndex | None = None,
                             on_frame: Callable[[int, PerceptionOutput | None], None] | None = None,
-                            relocalize_first: bool = True) -> dict[str, LocalizationResult]:
+                            relocalize_first: bool = True,
+                            skip_bad_frames: bool = False) -> dict[str, LocalizationResult]:
     """Several localizers over one pass of the perception (each frame's perception runs once).
 
     Every localizer starts from the same noisy prior and gets the same odometry, so the results
@@ -179,7 +191,8 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
     each frame's perception (to keep some for other experiments). With ``relocalize_first`` the
     prior is first aligned with the first image by the single-image solver (a GNSS fix can be a
     metre off, and the smoother alone may then settle in the neighbouring lane). Other
-    arguments as :func:`localize_sequence`.
+    arguments as :func:`localize_sequence` (a :class:`FrameError`'s ``partial`` holds every
+    config's results of the frames before the bad one).
     """
     if seq.T_world_vehicle is None:
         raise InputError(seq.root, "no ground-truth poses: an initial pose is needed (not supported yet)")
@@ -190,7 +203,33 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
     T0, noise_sigma = initial_pose(seq, seed, init_noise)
     index = index or MapIndex(hd)
     prior_sigma = np.maximum(noise_sigma, 1e-3) * 2
-    first = perception(0, seq.images[0]) if (perception is not None and relocalize_first) else None
+    N = len(seq)
+    out = {name: (np.zeros((N, 4, 4)), np.zeros((N, 6, 6)), np.zeros(N, int), np.zeros(N, int), np.ones(N),
+                  np.zeros(N)) for name in configs}
+    skipped: list[int] = []
+
+    def results(n: int) -> dict[str, LocalizationResult]:
+        """The results of frames 0 … n − 1."""
+        gt = seq.T_world_vehicle[:n]
+        return {name: LocalizationResult(seq.timestamps[:n].copy(), poses[:n].copy(), covs[:n].copy(),
+                                         npts[:n].copy(), nl[:n].copy(), trajectory_metrics(gt, poses[:n]),
+                                         emulated,
+                                         scale[:n].copy() if configs[name].estimate_scale else None,
+                                         yaw_bias[:n].copy() if configs[name].estimate_yaw_bias else None,
+                                         tuple(k for k in skipped if k < n))
+                for name, (poses, covs, npts, nl, scale, yaw_bias) in out.items()}
+
+    def perceive(k: int) -> PerceptionOutput | None:
+        try:
+            return perception(k, seq.images[k])
+        except InputError as e:
+            if not skip_bad_frames:
+                raise FrameError(e.source, e.problem, k, results(k) if k > 0 else None) from None
+            skipped.append(k)
+            tqdm.write(f"warning: frame {k} skipped (localized by odometry alone): {e}", file=sys.stderr)
+            return None
+
+    first = perceive(0) if (perception is not None and relocalize_first) else None
     locs = {}
     for name, cfg in configs.items():
         locs[name] = Localizer(hd, seq.camera, cfg, index)
@@ -200,17 +239,14 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
         locs[name].initialize(seq.timestamps[0], start, prior_sigma)
     # odometry steps by the frame they end at
     step_of = {round(float(t), 6): i for i, t in enumerate(odo.t_to)}
-    N = len(seq)
-    out = {name: (np.zeros((N, 4, 4)), np.zeros((N, 6, 6)), np.zeros(N, int), np.zeros(N, int), np.ones(N),
-                  np.zeros(N)) for name in configs}
     t0 = seq.timestamps[0]
     for k in tqdm(range(N), desc="localizing", unit="frame", disable=not progress):
         t = float(seq.timestamps[k])
         dark = blackout is not None and blackout[0] <= t - t0 < blackout[1]
-        if k == 0 and first is not None:
+        if k == 0 and relocalize_first:
             p = None if dark else first
         else:
-            p = perception(k, seq.images[k]) if (perception is not None and not dark) else None
+            p = perceive(k) if (perception is not None and not dark) else None
         if on_frame is not None:
             on_frame(k, p)
         i = step_of.get(round(t, 6))
@@ -220,15 +256,12 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
                 est = loc.step(t, p, delta, sig[i] if i is not None else None)
             except RuntimeError as e:   # GTSAM: indeterminate (singular) linear system
                 raise LocalizationError(f"{name}: the pose graph became singular at frame {k} "
-                                        f"(t = {t:.2f} s): {str(e).strip().splitlines()[0]}") from None
+                                        f"(t = {t:.2f} s): {str(e).strip().splitlines()[0]}",
+                                        results(k) if k > 0 else None) from None
             poses, covs, npts, nl, scale, yaw_bias = out[name]
             poses[k], covs[k], npts[k], nl[k] = est.pose, est.covariance, est.border_points, est.lights
             scale[k], yaw_bias[k] = loc.scale, loc.yaw_bias
-    return {name: LocalizationResult(seq.timestamps.copy(), poses, covs, npts, nl,
-                                     trajectory_metrics(seq.T_world_vehicle, poses), emulated,
-                                     scale if configs[name].estimate_scale else None,
-                                     yaw_bias if configs[name].estimate_yaw_bias else None)
-            for name, (poses, covs, npts, nl, scale, yaw_bias) in out.items()}
+    return results(N)
 
 
 def write_results(out: Path, seq: Sequence, res: LocalizationResult, extra: dict | None = None) -> dict:
@@ -246,13 +279,16 @@ def write_results(out: Path, seq: Sequence, res: LocalizationResult, extra: dict
              for t, a, b, s, c, d in zip(res.timestamps, res.border_points, res.lights, sig, scale, yaw_bias)]
     (out / "estimates.csv").write_text("\n".join(rows) + "\n")
     metrics = dict(res.metrics or {})
+    n = len(res.timestamps)   # fewer than the sequence's frames when a run stopped early
     if seq.T_world_vehicle is not None:
-        write_tum(out / "groundtruth.tum", seq.timestamps, seq.T_world_vehicle)
-        steps = np.linalg.norm(np.diff(seq.T_world_vehicle[:, :3, 3], axis=0), axis=1)
+        T_gt = seq.T_world_vehicle[:n]
+        write_tum(out / "groundtruth.tum", seq.timestamps[:n], T_gt)
+        steps = np.linalg.norm(np.diff(T_gt[:, :3, 3], axis=0), axis=1)
         dist = np.concatenate([[0], np.cumsum(steps)])
-        plot_errors_along(out / "errors.png", dist, {"estimate": errors_along(seq.T_world_vehicle, res.poses)},
+        plot_errors_along(out / "errors.png", dist, {"estimate": errors_along(T_gt, res.poses)},
                           title=f"{seq.root.name}: error along the drive")
     metrics["odometry_emulated"] = res.odometry_emulated
+    metrics["skipped_frames"] = [int(k) for k in res.skipped_frames]
     metrics.update(extra or {})
     tmp = out / "metrics.json.tmp"
     tmp.write_text(json.dumps(metrics, indent=2))

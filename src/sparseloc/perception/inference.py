@@ -117,7 +117,7 @@ class Perception:
                                    f"tensor; got {type(images).__name__}")
         out = []
         for i, item in enumerate(images):
-            img, source = self._load(i, item)
+            img, source = self._load(i, item, len(images))
             if expected_hw is not None and img.shape[:2] != expected_hw:
                 raise ImageError(source, f"is {_wxh(img.shape[:2])} (width x height), the camera is "
                                          f"declared {_wxh(expected_hw)}")
@@ -125,13 +125,13 @@ class Perception:
         return out
 
     @staticmethod
-    def _load(i: int, item) -> tuple[np.ndarray, str | Path]:
-        """One list entry → ((H,W,3) uint8 RGB, what to name it in errors)."""
+    def _load(i: int, item, n: int = 2) -> tuple[np.ndarray, str | Path]:
+        """Entry ``i`` of a list of ``n`` → ((H,W,3) uint8 RGB, what to name it in errors)."""
         if isinstance(item, (str, Path)):
             try:
                 img = _decode(Path(item), cv2.IMREAD_COLOR)
-            except InputError as e:
-                raise ImageError(e.source, f"{e.problem} (image {i})") from None
+            except InputError as e:   # the file names it; its place matters in a longer list
+                raise ImageError(e.source, e.problem + (f" (image {i})" if n > 1 else "")) from None
             return cv2.cvtColor(img, cv2.COLOR_BGR2RGB), item
         source = f"image {i}"
         if not isinstance(item, np.ndarray):
