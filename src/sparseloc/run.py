@@ -175,7 +175,6 @@ def localize_sequence(seq: Sequence, hd, perception: Callable[[int, Path], Perce
                                    index=index, skip_bad_frames=skip_bad_frames)["estimate"]
 
 
-
 def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path], PerceptionOutput] | None,
                             configs: Mapping[str, LocalizerConfig], *, seed: int = 0,
                             init_noise: np.ndarray | None = None, progress: bool = True,
