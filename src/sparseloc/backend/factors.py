@@ -202,7 +202,9 @@ def wheel_odometry_factor(key_prev: int, key_next: int, delta: np.ndarray, sigma
     scalar variables (None: not estimated, s = 1 and b = 0)."""
     d = np.asarray(delta, dtype=float).copy()
     model = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, dtype=float))
-    keys = [key_prev, key_next] + [k for k in (key_scale, key_bias) if k is not None]
+    # the estimated scalars, each with the index of its Jacobian in wheel_odometry_error's
+    extra = [(k, i) for k, i in ((key_scale, 2), (key_bias, 3)) if k is not None]
+    keys = [key_prev, key_next] + [k for k, _ in extra]
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         s = values.atDouble(key_scale) if key_scale is not None else 1.0
@@ -211,12 +213,8 @@ def wheel_odometry_factor(key_prev: int, key_next: int, delta: np.ndarray, sigma
                                     jacobian=jacobians is not None)
         if jacobians is not None:
             jacobians[0], jacobians[1] = H[0], H[1]
-            i = 2
-            if key_scale is not None:
-                jacobians[i] = H[2]
-                i += 1
-            if key_bias is not None:
-                jacobians[i] = H[3]
+            for j, (_, i) in enumerate(extra, start=2):
+                jacobians[j] = H[i]
         return e
 
     return gtsam.CustomFactor(model, keys, error)
