@@ -33,6 +33,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_render.py
 	$(PY) benchmarks/bench_backend.py
 	$(PY) benchmarks/bench_perception.py
+	$(PY) benchmarks/bench_parallel.py
 
 clean-venv:
 	rm -rf $(VENV)

@@ -1,6 +1,7 @@
 """The streaming localizer on a short simulated drive with oracle perception."""
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -104,10 +105,10 @@ def test_recovers_after_a_perception_blackout(drive):
     assert sig_y[np.flatnonzero(after)[-1]] < sig_y[k_dark_end]
 
 
-def test_a_wrong_light_in_the_map_is_ridden_out(drive):
+def test_a_wrong_light_in_the_map_is_refused_by_the_innovation_gate(drive):
     seq, hd, index = drive
     good = localize_sequence(seq, hd, OraclePerception(seq, index), CFG, progress=False)
-    # move one light that the drive sees 3 m sideways in the map (not in the images)
+    # move the light that the drive sees most 5 m sideways in the map (not in the images)
     seen = {}
     for k in range(len(seq)):
         for t in index.visible(seq.T_world_vehicle[k], seq.camera, 60.0).lights:
@@ -118,11 +119,115 @@ def test_a_wrong_light_in_the_map_is_ridden_out(drive):
     t = hd.traffic_lights[lid]
     moved = dataclasses.replace(hd)
     moved.traffic_lights = dict(hd.traffic_lights)
-    shift = np.array([-t.facing[1], t.facing[0], 0.0]) * 3.0
+    shift = np.array([-t.facing[1], t.facing[0], 0.0]) * 5.0
     moved.traffic_lights[lid] = TrafficLight(t.id, t.points + shift, t.height, t.facing, t.subtype)
     bad = localize_sequence(seq, moved, OraclePerception(seq, MapIndex(moved)), CFG, progress=False)
-    assert bad.metrics["max_lat"] < 1.0
-    assert bad.metrics["mae"]["lat"] < good.metrics["mae"]["lat"] + 0.1
+    assert bad.metrics["mae"]["lat"] <= 0.10
+    assert bad.metrics["mae"]["lon"] <= 1.5 * good.metrics["mae"]["lon"]
+
+
+def test_the_gate_refuses_a_light_far_from_its_prediction_and_then_drops_it(fixture_map):
+    """One frame at a time on the fixture street: a detection 20 px beside the light's
+    reprojection is inside the matcher's association gate but, with a pose known to a few
+    centimetres, outside the innovation gate; three refusals in a row and the light is dropped."""
+    from sparseloc.geometry import PinholeCamera, forward_camera_extrinsic
+    from sparseloc.perception import Detections, PerceptionOutput
+
+    cam = PinholeCamera.from_fov(640, 360, 70.0, forward_camera_extrinsic(1.6, 0.0, 1.5, np.radians(2.0)))
+    light = fixture_map.traffic_lights[20]
+    bg = np.stack([np.zeros((360, 640)), np.zeros((360, 640)), np.ones((360, 640))])
+
+    def frame(T, offset_px):
+        u, v = cam.project(light.center[None], T).uv[0] + np.array([offset_px, 0.0])
+        det = Detections(np.array([[u - 3, v - 8, u + 3, v + 8]]), np.full((1, 4), 1.0), np.full((1, 4), 0.1),
+                         np.array([0.9]))
+        return PerceptionOutput(bg, np.full((360, 640), 0.05), det)
+
+    tight = np.array([1e-3, 1e-3, 1e-3, 0.02, 0.02, 0.02])
+    step = np.eye(4)
+    step[0, 3] = 1.0
+    for offset, accepted in ((0.0, True), (20.0, False)):
+        loc = Localizer(fixture_map, cam, LocalizerConfig(ground_sigma=None), MapIndex(fixture_map))
+        T = np.eye(4)
+        T[:3, 3] = [-45.0, -1.75, 0.0]
+        loc.initialize(0.0, T, tight)
+        used, refused = [], []
+        for k in range(6):
+            est = loc.step(0.2 * k, frame(T, offset), step if k else None, tight if k else None)
+            used.append(est.lights)
+            refused.append(est.rejected_lights)
+            T = T @ step
+        if accepted:
+            assert used == [1] * 6 and sum(refused) == 0
+        else:
+            assert used == [0] * 6 and refused == [1, 1, 1, 0, 0, 0]
+
+
+def test_the_map_frame_is_the_sequences_with_or_without_map(drive, tmp_path):
+    from click.testing import CliRunner
+
+    from sparseloc.cli import main
+
+    seq, _, _ = drive
+    a = CliRunner().invoke(main, ["localize", "--sequence", str(seq.root), "--oracle", "--out", str(tmp_path / "a")])
+    b = CliRunner().invoke(main, ["localize", "--sequence", str(seq.root), "--map", str(seq.map_path), "--oracle",
+                                  "--out", str(tmp_path / "b")])
+    assert a.exit_code == 0 and b.exit_code == 0, a.output + b.output
+    ta, tb = np.loadtxt(tmp_path / "a" / "trajectory.tum"), np.loadtxt(tmp_path / "b" / "trajectory.tum")
+    np.testing.assert_allclose(ta, tb, atol=1e-6)
+    assert "extent" not in b.stderr          # the sequence's origin was used, nothing to say
+    assert json.loads((tmp_path / "b" / "metrics.json").read_text())["frames_without_map"] == 0
+
+
+def test_a_map_of_another_place_stops_before_the_first_frame(drive, tmp_path):
+    from click.testing import CliRunner
+
+    from sparseloc.cli import main
+    from sparseloc.maps import write_lanelet2
+    from sparseloc.sim.city import generate_city
+
+    seq, hd, _ = drive
+    other = write_lanelet2(generate_city(12345, CityConfig(blocks_x=3, blocks_y=3)).map, tmp_path / "other.osm")
+    r = CliRunner().invoke(main, ["localize", "--sequence", str(seq.root), "--map", str(other), "--oracle",
+                                  "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "Traceback" not in r.output
+    assert "is outside the map" in r.output and "--origin" in r.output
+    assert not (tmp_path / "o").exists()
+    # the same map read about an origin 1 km away: also outside
+    o = seq.map_origin
+    r = CliRunner().invoke(main, ["localize", "--sequence", str(seq.root), "--oracle", "--origin", str(o.lat + 0.009),
+                                  str(o.lon), str(o.alt), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "is outside the map" in r.output
+
+
+def test_frames_without_a_map_factor_are_counted_and_said(drive, capsys):
+    seq, hd, index = drive
+    res = localize_sequence(seq, hd, OraclePerception(seq, index), CFG, progress=False, blackout=(2.0, 1e9))
+    n_dark = int(np.sum(seq.timestamps - seq.timestamps[0] >= 2.0))
+    assert res.frames_without_map == n_dark
+    assert "added no lane border or traffic light" in capsys.readouterr().err
+
+
+def test_an_interrupted_localize_writes_what_it_has(drive, tmp_path, monkeypatch):
+    from click.testing import CliRunner
+
+    from sparseloc import run
+    from sparseloc.cli import main
+
+    seq, _, _ = drive
+    orig = run.OraclePerception.__call__
+
+    def stop_at_20(self, k, path):
+        if k == 20:
+            raise KeyboardInterrupt
+        return orig(self, k, path)
+
+    monkeypatch.setattr(run.OraclePerception, "__call__", stop_at_20)
+    r = CliRunner().invoke(main, ["localize", "--sequence", str(seq.root), "--oracle", "--out", str(tmp_path / "o")])
+    assert r.exit_code == 130
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert m["interrupted"] is True and m["stopped_at_frame"] == 20 and m["frames"] == 20
+    assert len(np.loadtxt(tmp_path / "o" / "trajectory.tum")) == 20
 
 
 def test_empty_frames_and_bad_inputs(drive):

@@ -99,7 +99,8 @@ def test_summary_numbers(fixture_map):
 def test_map_info_cli_json(fixture_osm):
     r = CliRunner().invoke(main, ["map-info", str(fixture_osm), "--json"])
     assert r.exit_code == 0, r.output
-    s = json.loads(r.output)
+    s = json.loads(r.stdout)
+    assert "centre of the map's extent" in r.stderr   # the frame it fell back to is said
     for key in ("lanelets", "road_lanelets", "lane_border_km", "traffic_lights", "extent_m"):
         assert key in s
     assert s["road_lanelets"] == 2 and s["traffic_lights"] == 1

@@ -13,14 +13,112 @@ from .errors import FrameError, InputError, LocalizationError
 
 
 class _Group(click.Group):
-    """Turns :class:`InputError` into one line on stderr and exit status 2."""
+    """Turns :class:`InputError` into one line on stderr and exit status 2, and a termination
+    signal into KeyboardInterrupt (so every command cleans up as after Ctrl-C; exit 130)."""
 
     def invoke(self, ctx):
+        import signal
+
+        def terminate(signum, frame):
+            raise KeyboardInterrupt(f"signal {signum}")
+
+        try:
+            signal.signal(signal.SIGTERM, terminate)
+        except ValueError:   # not the main thread (e.g. under a test runner's thread)
+            pass
         try:
             return super().invoke(ctx)
         except (InputError, LocalizationError) as e:
             click.echo(f"error: {e}", err=True)
             ctx.exit(2)
+        except KeyboardInterrupt:
+            click.echo("interrupted", err=True)
+            ctx.exit(130)
+
+
+class _OriginOption(click.Option):
+    """``--origin LAT LON [ALT]``: two or three numbers after one flag (click's ``nargs`` is
+    fixed, so the parser takes the third only when it is a number)."""
+
+    def add_to_parser(self, parser, ctx) -> None:
+        super().add_to_parser(parser, ctx)
+        opt = next(o for o in parser._long_opt.values() if o.obj is self)
+        process = opt.process
+
+        def greedy(value, state) -> None:
+            vals = [value]
+            while len(vals) < 3 and state.rargs and _is_number(state.rargs[0]):
+                vals.append(state.rargs.pop(0))
+            process(" ".join(vals), state)
+
+        opt.process = greedy
+
+
+def _is_number(s: str) -> bool:
+    try:
+        float(s)
+        return True
+    except ValueError:
+        return False
+
+
+def _parse_origin(ctx, param, value):
+    """The ``--origin`` value as a checked GeoOrigin (None when not given)."""
+    if value is None:
+        return None
+    from .maps import geo_origin
+
+    parts = value.replace(",", " ").split()
+    try:
+        return geo_origin(parts, "--origin")
+    except (InputError, ValueError) as e:
+        raise click.BadParameter(f"expected LAT LON [ALT] in degrees (and metres): {e}") from None
+
+
+def origin_option(f):
+    return click.option(
+        "--origin", cls=_OriginOption, default=None, metavar="LAT LON [ALT]", callback=_parse_origin,
+        help="Geographic origin of the local metric frame (degrees, metres). Default: the "
+             "sequence's own map_origin, else the map's geoReference, else the centre of the "
+             "map's extent (said on stderr).")(f)
+
+
+def threads_option(f):
+    """``--threads N``: size torch's, OpenCV's and BLAS's thread pools before the command runs."""
+    import functools
+
+    @functools.wraps(f)
+    def run(*args, threads=None, **kwargs):
+        from .threads import set_threads
+
+        set_threads(threads)
+        return f(*args, **kwargs)
+
+    return click.option(
+        "--threads", type=click.IntRange(min=1), default=None, metavar="N",
+        help="Threads for the network, OpenCV and BLAS. Default: OMP_NUM_THREADS, else the CPUs "
+             "this process may use. Give each of two jobs on one machine its share.")(run)
+
+
+def read_map_for(map_path, origin=None, sequence_origin=None):
+    """The map in the frame of :func:`sparseloc.maps.choose_map_frame`; says on stderr when it
+    falls back to the centre of the map's extent."""
+    from .maps import read_map
+
+    hd, frame = read_map(map_path, origin, sequence_origin)
+    if frame.source == "extent":
+        o = frame.origin
+        click.echo(f"note: {map_path}: no --origin and no map_origin in the sequence; reading the map "
+                   f"about {frame.describe().split(' (')[0]} (lat {o.lat:.7f}, lon {o.lon:.7f})", err=True)
+    return hd
+
+
+def checked_out(out, option: str = "--out", file: bool = False):
+    """``--out`` checked (a folder, or with ``file`` a file's folder, that is or can be created
+    writable) before any work."""
+    from .outdir import check_output_dir, check_output_file
+
+    return check_output_file(out, option) if file else check_output_dir(out, option)
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
@@ -42,8 +140,8 @@ def main() -> None:
 @main.command("map-info")
 @click.argument("map_path", metavar="MAP.osm")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object.")
-@click.option("--origin", nargs=2, type=float, metavar="LAT LON", default=None,
-              help="Origin of the local metric frame (degrees). Default: centre of the map's extent.")
+@origin_option
+@threads_option
 def map_info(map_path: str, as_json: bool, origin) -> None:
     """Summarise a Lanelet2 map: lanelets, road lanelets, visible lane-border length by kind
     (solid, dashed, double, curb, road_border, barrier), traffic lights and extent.
@@ -52,9 +150,9 @@ def map_info(map_path: str, as_json: bool, origin) -> None:
     With --json the keys are: lanelets, road_lanelets, lane_border_km (by kind),
     lane_border_km_total, traffic_lights, extent_m (min/max/size in metres), origin.
     """
-    from .maps import GeoOrigin, format_summary, map_summary, read_lanelet2
+    from .maps import format_summary, map_summary
 
-    hd = read_lanelet2(map_path, GeoOrigin(*origin) if origin else None)
+    hd = read_map_for(map_path, origin)
     summary = map_summary(hd)
     if as_json:
         click.echo(json.dumps(summary, indent=2))
@@ -67,6 +165,7 @@ def map_info(map_path: str, as_json: bool, origin) -> None:
               help="A drive in the Lyft Level 5 format (simulated, or real with --map).")
 @click.option("--map", "map_path", default=None, metavar="MAP.osm",
               help="Lanelet2 map (default: the sequence's own map.osm).")
+@origin_option
 @click.option("--oracle", is_flag=True, help="Perception from the simulator's ground truth (degraded like a network).")
 @click.option("--checkpoint", default=None, metavar="CKPT",
               help="Perception from this network checkpoint (default: the network shipped with sparseloc).")
@@ -87,7 +186,8 @@ def map_info(map_path: str, as_json: bool, origin) -> None:
                    "Without it the run stops there, after writing the results of the frames before.")
 @click.option("--seed", default=0, show_default=True, help="Seed of the oracle's errors and of the prior's noise.")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder for the results.")
-def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lights, no_ground, yaw_bias,
+@threads_option
+def localize_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, window, no_lights, no_ground, yaw_bias,
                  skip_bad_frames, seed, out) -> None:
     """Localize a drive in a sparse HD map: the main job.
 
@@ -97,20 +197,30 @@ def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lig
     --yaw-bias, of its yaw-rate bias in rad/s), and when
     the sequence has ground truth: OUT/groundtruth.tum,
     OUT/metrics.json (RMSE and MAE of lon, lat, z [m] and yaw, pitch, roll [deg]; frames;
-    max_lat) and OUT/errors.png. A sequence without odometry gets it emulated from its
-    ground-truth poses with the simulator's motion model.
+    max_lat; frames_without_map: frames whose perception added no map factor;
+    rejected_lights: light associations refused by the innovation gate) and OUT/errors.png.
+    A sequence without odometry gets it emulated from its ground-truth poses with the
+    simulator's motion model.
+
+    \b
+    The map is read about --origin when given, else the sequence's own map_origin (with or
+    without --map), else the map's geoReference, else the centre of its extent (said on
+    stderr). A drive that does not start on the map's roads stops before the first frame.
+    Ctrl-C writes the frames done so far (metrics.json: interrupted).
     """
     from pathlib import Path
 
     from .backend.localizer import LocalizerConfig
     from .datasets import read_lyft_sequence
-    from .maps import MapIndex, read_lanelet2
+    from .errors import Interrupted
+    from .maps import MapIndex
     from .run import NetworkPerception, OraclePerception, localize_sequence, write_results
 
     from .perception import DEFAULT_CHECKPOINT
 
     if oracle and checkpoint is not None:
         raise click.UsageError("choose one perception: --oracle or --checkpoint CKPT")
+    checked_out(out)
     if not oracle and checkpoint is None:
         if not DEFAULT_CHECKPOINT.is_file():
             raise InputError(DEFAULT_CHECKPOINT, "no network ships with this installation: "
@@ -120,7 +230,7 @@ def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lig
     mp = map_path or seq.map_path
     if mp is None:
         raise InputError(sequence, "no map.osm in the sequence: pass --map MAP.osm")
-    hd = read_lanelet2(mp, seq.map_origin if map_path is None else None)
+    hd = read_map_for(mp, origin, seq.map_origin)
     index = MapIndex(hd)
     cfg = LocalizerConfig(window=window, costmap=costmap.lower(), use_lights=not no_lights,
                           estimate_yaw_bias=yaw_bias)
@@ -132,6 +242,15 @@ def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lig
     try:
         res = localize_sequence(seq, hd, perception, cfg, seed=seed, index=index,
                                 skip_bad_frames=skip_bad_frames)
+    except Interrupted as e:
+        if e.partial:
+            write_results(Path(out), seq, e.partial["estimate"], {**extra, "interrupted": True,
+                                                                  "stopped_at_frame": e.frame})
+            click.echo(f"interrupted at frame {e.frame}: the results of frames 0-{e.frame - 1} are in {out} "
+                       "(metrics.json: interrupted)", err=True)
+        else:
+            click.echo("interrupted before the first frame: nothing written", err=True)
+        sys.exit(130)
     except (FrameError, LocalizationError) as e:
         if not e.partial:
             raise
@@ -154,6 +273,11 @@ def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lig
         ks = ", ".join(str(k) for k in res.skipped_frames[:10]) + (" …" if len(res.skipped_frames) > 10 else "")
         click.echo(f"{len(res.skipped_frames)} frame(s) with unusable input localized by odometry alone: {ks}",
                    err=True)
+    if res.frames_without_map:
+        click.echo(f"{res.frames_without_map} of {len(res.timestamps)} frames added no map factor", err=True)
+    if res.rejected_lights:
+        click.echo(f"{res.rejected_lights} traffic-light association(s) refused by the innovation gate "
+                   "(a light the map has elsewhere, or a wrong association)", err=True)
     click.echo(f"results in {out}")
 
 
@@ -168,6 +292,7 @@ def localize_cmd(sequence, map_path, oracle, checkpoint, costmap, window, no_lig
 @click.option("--resume", is_flag=True, help="Continue RUN/checkpoint.pt up to --epochs.")
 @click.option("--seed", default=0, show_default=True, help="Seed of initialisation, shuffling and augmentation.")
 @click.option("--max-images", type=int, default=None, help="Use only the first N images of each split.")
+@threads_option
 def train_cmd(data_dir, preset, out, epochs, resume, seed, max_images) -> None:
     """Train the evidential perception network (drivable area + traffic lights).
 
@@ -190,6 +315,7 @@ def train_cmd(data_dir, preset, out, epochs, resume, seed, max_images) -> None:
     """
     from .perception.train import train
 
+    checked_out(out)
     res = train(data_dir, preset, out, epochs=epochs, resume=resume, seed=seed,
                 max_images=max_images, progress=True)
     if res["rank"] != 0:
@@ -215,6 +341,7 @@ def train_cmd(data_dir, preset, out, epochs, resume, seed, max_images) -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print the metrics as one JSON object.")
 @click.option("--plot", "plot_path", default=None, type=click.Path(dir_okay=False), metavar="PNG",
               help="Write the calibration plot (accuracy vs probability, RMSE vs RMV).")
+@threads_option
 def calibration_cmd(data_dir, split, checkpoint, bins, max_images, as_json, plot_path) -> None:
     """Calibration and accuracy of a perception network on a BDD100K-layout split.
 
@@ -276,6 +403,7 @@ def calibration_cmd(data_dir, split, checkpoint, bins, max_images, as_json, plot
               help="Checkpoint to write. Default: CKPT itself.")
 @click.option("--max-images", type=click.IntRange(min=1), default=None, help="Use only the first N images.")
 @click.option("--bins", default=15, show_default=True, type=click.IntRange(min=1), help="ECE / ENCE bins.")
+@threads_option
 def recalibrate_cmd(checkpoint, data_dir, split, out, max_images, bins) -> None:
     """Fit the size of the network's uncertainties on held-back images and store it in the checkpoint.
 
@@ -289,6 +417,8 @@ def recalibrate_cmd(checkpoint, data_dir, split, out, max_images, bins) -> None:
     """
     from .perception.recalibration import recalibrate_checkpoint
 
+    if out is not None:
+        checked_out(out, file=True)
     rc, s = recalibrate_checkpoint(checkpoint, data_dir, split, out, max_images=max_images, bins=bins,
                                    progress=True)
 
@@ -315,9 +445,11 @@ def simulate() -> None:
 @click.option("--length-km", default=2.6, show_default=True, help="Length of the drive.")
 @click.option("--map", "map_path", default=None, metavar="MAP.osm",
               help="Drive a real Lanelet2 map (dressed with buildings, trees, lights) instead of a generated city.")
+@origin_option
 @click.option("--fps", default=5.0, show_default=True, help="Camera frames per second (at most 30).")
 @click.option("--overwrite", is_flag=True, help="Replace an earlier simulation in --out.")
-def simulate_drive_cmd(out, seed, length_km, map_path, fps, overwrite) -> None:
+@threads_option
+def simulate_drive_cmd(out, seed, length_km, map_path, origin, fps, overwrite) -> None:
     """Simulate a drive and write it as a Lyft Level 5 perception-format dataset.
 
     \b
@@ -330,8 +462,11 @@ def simulate_drive_cmd(out, seed, length_km, map_path, fps, overwrite) -> None:
     """
     from .sim.pipeline import simulate_drive_dataset
 
+    checked_out(out)
+    if map_path is not None:   # read it here, where the frame rule is said, and check it first
+        read_map_for(map_path, origin)
     m = simulate_drive_dataset(out, seed=seed, length_km=length_km, map_path=map_path, fps=fps,
-                               overwrite=overwrite)
+                               overwrite=overwrite, origin=origin)
     click.echo(f"wrote {m['frames']} frames, {m['length_km']:.2f} km, {m['duration_s']:.0f} s of "
                f"driving in {m['world']} to {out}")
 
@@ -345,6 +480,7 @@ def simulate_drive_cmd(out, seed, length_km, map_path, fps, overwrite) -> None:
 @click.option("--light-weight", default=3.0, show_default=True,
               help="Favour frames with traffic lights in view: probability ∝ 1 + W·lights (0 = uniform).")
 @click.option("--overwrite", is_flag=True, help="Replace an earlier simulation in --out.")
+@threads_option
 def simulate_perception_cmd(out, images, seed, images_per_city, light_weight, overwrite) -> None:
     """Render a BDD100K-layout perception set from many cities and random drives.
 
@@ -356,6 +492,7 @@ def simulate_perception_cmd(out, images, seed, images_per_city, light_weight, ov
     """
     from .sim.pipeline import simulate_perception_dataset
 
+    checked_out(out)
     if not light_weight >= 0:
         raise click.BadParameter(f"must be ≥ 0, got {light_weight}", param_hint="--light-weight")
     m = simulate_perception_dataset(out, images=images, seed=seed, images_per_city=images_per_city,
@@ -368,6 +505,7 @@ def simulate_perception_cmd(out, images, seed, images_per_city, light_weight, ov
 @click.argument("dataset", metavar="DIR")
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="PNG file to write.")
 @click.option("--frames", default=9, show_default=True, help="How many frames to show.")
+@threads_option
 def simulate_preview_cmd(dataset, out, frames) -> None:
     """Contact sheet of a simulated (or real) dataset: frames with their labels (direct
     drivable blue, alternative red, traffic-light boxes yellow) and, for a drive, a top-down map
@@ -376,6 +514,7 @@ def simulate_preview_cmd(dataset, out, frames) -> None:
 
     from .sim.preview import preview_dataset
 
+    checked_out(out, file=True)
     if not Path(dataset).is_dir():
         raise InputError(dataset, "folder not found")
     what = preview_dataset(dataset, out, n=frames)
@@ -389,6 +528,7 @@ def _reproduce(out, quick, seed, checkpoint) -> None:
     from .evaluation.reproduce import (ReproduceConfig, calibration_markdown, reproduce, table1_markdown,
                                        table2_markdown)
 
+    checked_out(out)
     cfg = (ReproduceConfig.quick_run(seed=seed, checkpoint=checkpoint) if quick
            else ReproduceConfig(seed=seed, checkpoint=checkpoint))
     rep = reproduce(Path(out), cfg, log=lambda s: click.echo(s, err=True))
@@ -408,6 +548,7 @@ def _reproduce(out, quick, seed, checkpoint) -> None:
 @click.option("--seed", default=23, show_default=True,
               help="Seed of the drive and trials (the held-out perception set uses seed + 1000).")
 @click.option("--checkpoint", default=None, metavar="CKPT", help="Network checkpoint (default: the shipped one).")
+@threads_option
 def reproduce_cmd(out, quick, seed, checkpoint) -> None:
     """Reproduce the paper's experiments: Table I, Table II, calibration, figures.
 
@@ -428,6 +569,7 @@ def reproduce_cmd(out, quick, seed, checkpoint) -> None:
 @click.option("--out", default="out/demo", show_default=True, type=click.Path(file_okay=False), metavar="DIR",
               help="Folder for the report.")
 @click.option("--seed", default=23, show_default=True, help="Seed of the drive and trials.")
+@threads_option
 def demo_cmd(out, seed) -> None:
     """The quick reproduction on the built-in default (what `make demo` runs)."""
     _reproduce(out, True, seed, None)
@@ -440,6 +582,7 @@ def demo_cmd(out, seed) -> None:
 @click.option("--out", required=True, type=click.Path(dir_okay=False), metavar="FILE.pt", help="Twin checkpoint to write.")
 @click.option("--iterations", default=400, show_default=True, type=click.IntRange(min=1), help="Optimizer steps.")
 @click.option("--seed", default=0, show_default=True, help="Seed of the head's initialisation and the shuffle.")
+@threads_option
 def softmax_twin_cmd(checkpoint, data_dir, out, iterations, seed) -> None:
     """Train the softmax twin of an evidential network (for the comparison figure).
 
@@ -449,6 +592,7 @@ def softmax_twin_cmd(checkpoint, data_dir, out, iterations, seed) -> None:
     """
     from .perception.twin import train_softmax_twin
 
+    checked_out(out, file=True)
     r = train_softmax_twin(checkpoint, data_dir, out, iterations=iterations, seed=seed)
     click.echo(f"softmax twin in {r['checkpoint']} ({r['iterations']} steps, final cross-entropy {r['loss']:.4f})")
 
@@ -457,10 +601,12 @@ def softmax_twin_cmd(checkpoint, data_dir, out, iterations, seed) -> None:
 @click.argument("src", metavar="CKPT")
 @click.argument("dst", metavar="OUT.pt")
 @click.option("--fp32", is_flag=True, help="Keep float32 weights (default: float16, half the size).")
+@threads_option
 def export_checkpoint_cmd(src, dst, fp32) -> None:
     """Strip a training checkpoint to what inference needs (weights, config), float16 by default."""
     from .perception.twin import export_checkpoint
 
+    checked_out(dst, "OUT.pt", file=True)
     r = export_checkpoint(src, dst, half=not fp32)
     click.echo(f"{r['checkpoint']}: {r['bytes'] / 2**20:.1f} MiB")
 

@@ -41,3 +41,12 @@ class LocalizationError(RuntimeError):
     def __init__(self, message: str, partial=None):
         super().__init__(message)
         self.partial = partial
+
+
+class Interrupted(KeyboardInterrupt):
+    """A run stopped by Ctrl-C or a termination signal; ``partial`` as :class:`FrameError`'s."""
+
+    def __init__(self, frame: int, partial=None):
+        super().__init__(f"interrupted at frame {frame}")
+        self.frame = int(frame)
+        self.partial = partial

@@ -23,7 +23,7 @@ from tqdm import tqdm
 from .backend.localizer import DEFAULT_PRIOR_SIGMA, Localizer, LocalizerConfig, localize_single_frame
 from .datasets import read_odometry_model
 from .datasets.sequence import Odometry, Sequence
-from .errors import FrameError, InputError, LocalizationError
+from .errors import FrameError, InputError, Interrupted, LocalizationError
 from .evaluation import trajectory_metrics, write_tum
 from .evaluation.metrics import errors_along
 from .evaluation.plots import plot_errors_along
@@ -34,7 +34,8 @@ from .sim.odometry import OdometryModel, emulate_odometry
 from .sim.oracle import marking_mask, oracle_perception
 
 GROUNDTRUTH = "groundtruth"
-
+NO_MAP_WARN_FRAMES = 25       # frames in a row without a map factor before the run warns (5 s at 5 Hz)
+OVERLAP_CHECK_M = 50.0        # m of the dead-reckoned start that must lie on the map's roads
 
 
 class OraclePerception:
@@ -91,6 +92,8 @@ class LocalizationResult:
     odometry_yaw_bias: np.ndarray | None = None   # (N,) rad/s, the online estimate of its yaw-rate
                                                   # bias after each frame (None: not estimated)
     skipped_frames: tuple[int, ...] = ()   # frames whose input was unusable (localized by odometry)
+    frames_without_map: int = 0            # frames with perception that added no map factor
+    rejected_lights: int = 0               # light associations refused by the innovation gate
 
 
 def odometry_for(seq: Sequence, seed: int = 0) -> tuple[Odometry, OdometryModel, bool]:
@@ -147,11 +150,43 @@ def dead_reckoning(seq: Sequence, seed: int = 0, init_noise: np.ndarray | None =
                               trajectory_metrics(seq.T_world_vehicle, poses), emulated)
 
 
+def map_overlap_problem(index: MapIndex, seq: Sequence, T0: np.ndarray, odo: Odometry,
+                        config: LocalizerConfig, max_offset: float = 2.0) -> str | None:
+    """Why the drive cannot be localized in this map, or None when it overlaps the map.
+
+    The first pose (the prior ``T0``) must see lane-border points or traffic lights of the map
+    within range, and at least half of the poses dead-reckoned over the first
+    :data:`OVERLAP_CHECK_M` m must stand in a road lanelet heading its way
+    (:meth:`MapIndex.on_road`, ``max_offset`` m beside it for the prior's and the odometry's
+    error). A map read about the wrong origin, or of another place, fails this.
+    """
+    rng = max(config.border_range, config.light_range)
+    vis = index.visible(T0, seq.camera, max_range=rng)
+    poses = [np.asarray(T0, dtype=float)]
+    travelled = 0.0
+    for d in odo.deltas:
+        if travelled >= OVERLAP_CHECK_M:
+            break
+        poses.append(poses[-1] @ d)
+        travelled += float(np.linalg.norm(d[:3, 3]))
+    on = float(np.mean([index.on_road(T, max_offset=max_offset) for T in poses]))
+    if (len(vis.points) or len(vis.lights)) and on >= 0.5:
+        return None
+    lo, hi = index.map.extent()
+    x, y = float(T0[0, 3]), float(T0[1, 3])
+    what = ("sees no lane border or traffic light of the map within "
+            f"{rng:.0f} m" if not (len(vis.points) or len(vis.lights)) else
+            f"is on one of the map's roads for only {100 * on:.0f} % of its first {OVERLAP_CHECK_M:.0f} m")
+    return (f"the drive (first pose at {x:.1f}, {y:.1f} m) is outside the map (extent x {lo[0]:.0f} … {hi[0]:.0f}, "
+            f"y {lo[1]:.0f} … {hi[1]:.0f} m): it {what}; pass --origin or check the map")
+
+
 def localize_sequence(seq: Sequence, hd, perception: Callable[[int, Path], PerceptionOutput] | None,
                       config: LocalizerConfig = LocalizerConfig(), *, seed: int = 0,
                       init_noise: np.ndarray | None = None, progress: bool = True,
                       blackout: tuple[float, float] | None = None,
-                      index: MapIndex | None = None, skip_bad_frames: bool = False) -> LocalizationResult:
+                      index: MapIndex | None = None, skip_bad_frames: bool = False,
+                      check_overlap: bool = True) -> LocalizationResult:
     """Localize every frame of ``seq`` in ``hd``.
 
     Args:
@@ -172,7 +207,8 @@ def localize_sequence(seq: Sequence, hd, perception: Callable[[int, Path], Perce
     """
     return localize_sequence_multi(seq, hd, perception, {"estimate": config}, seed=seed,
                                    init_noise=init_noise, progress=progress, blackout=blackout,
-                                   index=index, skip_bad_frames=skip_bad_frames)["estimate"]
+                                   index=index, skip_bad_frames=skip_bad_frames,
+                                   check_overlap=check_overlap)["estimate"]
 
 
 def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path], PerceptionOutput] | None,
@@ -182,7 +218,8 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
                             index: MapIndex | None = None,
                             on_frame: Callable[[int, PerceptionOutput | None], None] | None = None,
                             relocalize_first: bool = True,
-                            skip_bad_frames: bool = False) -> dict[str, LocalizationResult]:
+                            skip_bad_frames: bool = False,
+                            check_overlap: bool = True) -> dict[str, LocalizationResult]:
     """Several localizers over one pass of the perception (each frame's perception runs once).
 
     Every localizer starts from the same noisy prior and gets the same odometry, so the results
@@ -192,6 +229,12 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
     metre off, and the smoother alone may then settle in the neighbouring lane). Other
     arguments as :func:`localize_sequence` (a :class:`FrameError`'s ``partial`` holds every
     config's results of the frames before the bad one).
+
+    With ``check_overlap`` (and perception) the drive's start must overlap the map
+    (:func:`map_overlap_problem`), else InputError before the first frame. During the run a
+    warning goes to stderr (once) when :data:`NO_MAP_WARN_FRAMES` frames in a row add no map
+    factor; ``frames_without_map`` counts all such frames. Ctrl-C (or SIGTERM turned into
+    KeyboardInterrupt) raises :class:`~sparseloc.errors.Interrupted` with the frames done.
     """
     if seq.T_world_vehicle is None:
         raise InputError(seq.root, "no ground-truth poses: an initial pose is needed (not supported yet)")
@@ -203,8 +246,15 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
     index = index or MapIndex(hd)
     prior_sigma = np.maximum(noise_sigma, 1e-3) * 2
     N = len(seq)
+    if perception is not None and check_overlap:
+        problem = map_overlap_problem(index, seq, T0, odo, next(iter(configs.values())))
+        if problem:
+            raise InputError(None, problem)
     out = {name: (np.zeros((N, 4, 4)), np.zeros((N, 6, 6)), np.zeros(N, int), np.zeros(N, int), np.ones(N),
                   np.zeros(N)) for name in configs}
+    no_map = {name: np.zeros(N, bool) for name in configs}
+    rejected = {name: np.zeros(N, int) for name in configs}
+    warned: set[str] = set()
     skipped: list[int] = []
 
     def results(n: int) -> dict[str, LocalizationResult]:
@@ -215,7 +265,8 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
                                          emulated,
                                          scale[:n].copy() if configs[name].estimate_scale else None,
                                          yaw_bias[:n].copy() if configs[name].estimate_yaw_bias else None,
-                                         tuple(k for k in skipped if k < n))
+                                         tuple(k for k in skipped if k < n), int(no_map[name][:n].sum()),
+                                         int(rejected[name][:n].sum()))
                 for name, (poses, covs, npts, nl, scale, yaw_bias) in out.items()}
 
     def perceive(k: int) -> PerceptionOutput | None:
@@ -239,27 +290,40 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
     # odometry steps by the frame they end at
     step_of = {round(float(t), 6): i for i, t in enumerate(odo.t_to)}
     t0 = seq.timestamps[0]
-    for k in tqdm(range(N), desc="localizing", unit="frame", disable=not progress):
-        t = float(seq.timestamps[k])
-        dark = blackout is not None and blackout[0] <= t - t0 < blackout[1]
-        if k == 0 and relocalize_first:
-            p = None if dark else first
-        else:
-            p = perceive(k) if (perception is not None and not dark) else None
-        if on_frame is not None:
-            on_frame(k, p)
-        i = step_of.get(round(t, 6))
-        delta = odo.deltas[i] if (k > 0 and i is not None) else None
-        for name, loc in locs.items():
-            try:
-                est = loc.step(t, p, delta, sig[i] if i is not None else None)
-            except RuntimeError as e:   # GTSAM: indeterminate (singular) linear system
-                raise LocalizationError(f"{name}: the pose graph became singular at frame {k} "
-                                        f"(t = {t:.2f} s): {str(e).strip().splitlines()[0]}",
-                                        results(k) if k > 0 else None) from None
-            poses, covs, npts, nl, scale, yaw_bias = out[name]
-            poses[k], covs[k], npts[k], nl[k] = est.pose, est.covariance, est.border_points, est.lights
-            scale[k], yaw_bias[k] = loc.scale, loc.yaw_bias
+    k = 0
+    try:
+        for k in tqdm(range(N), desc="localizing", unit="frame", disable=not progress):
+            t = float(seq.timestamps[k])
+            dark = blackout is not None and blackout[0] <= t - t0 < blackout[1]
+            if k == 0 and relocalize_first:
+                p = None if dark else first
+            else:
+                p = perceive(k) if (perception is not None and not dark) else None
+            if on_frame is not None:
+                on_frame(k, p)
+            i = step_of.get(round(t, 6))
+            delta = odo.deltas[i] if (k > 0 and i is not None) else None
+            for name, loc in locs.items():
+                try:
+                    est = loc.step(t, p, delta, sig[i] if i is not None else None)
+                except RuntimeError as e:   # GTSAM: indeterminate (singular) linear system
+                    raise LocalizationError(f"{name}: the pose graph became singular at frame {k} "
+                                            f"(t = {t:.2f} s): {str(e).strip().splitlines()[0]}",
+                                            results(k) if k > 0 else None) from None
+                poses, covs, npts, nl, scale, yaw_bias = out[name]
+                poses[k], covs[k], npts[k], nl[k] = est.pose, est.covariance, est.border_points, est.lights
+                scale[k], yaw_bias[k] = loc.scale, loc.yaw_bias
+                rejected[name][k] = est.rejected_lights
+                if perception is not None and k not in skipped:
+                    no_map[name][k] = est.border_points == 0 and est.lights == 0
+                    run = no_map[name][max(0, k - NO_MAP_WARN_FRAMES + 1):k + 1]
+                    if len(run) == NO_MAP_WARN_FRAMES and run.all() and name not in warned:
+                        warned.add(name)
+                        tqdm.write(f"warning: {name}: frames {k - NO_MAP_WARN_FRAMES + 1}-{k} added no lane "
+                                   "border or traffic light (dead reckoning); is the map right for this "
+                                   "drive? (counted in metrics.json: frames_without_map)", file=sys.stderr)
+    except KeyboardInterrupt:
+        raise Interrupted(k, results(k) if k > 0 else None) from None
     return results(N)
 
 
@@ -288,6 +352,8 @@ def write_results(out: Path, seq: Sequence, res: LocalizationResult, extra: dict
                           title=f"{seq.root.name}: error along the drive")
     metrics["odometry_emulated"] = res.odometry_emulated
     metrics["skipped_frames"] = [int(k) for k in res.skipped_frames]
+    metrics["frames_without_map"] = int(res.frames_without_map)
+    metrics["rejected_lights"] = int(res.rejected_lights)
     metrics.update(extra or {})
     tmp = out / "metrics.json.tmp"
     tmp.write_text(json.dumps(metrics, indent=2))

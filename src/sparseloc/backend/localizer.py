@@ -81,6 +81,16 @@ class LocalizerConfig:
                                      # lane at 65 m (drive 11, 2 of 3 starts) and at 50 m (the
                                      # held-out drive), never at 80 m
     light_cauchy_k: float = 3.0
+    light_gate_chi2: float | None = 13.8   # innovation gate of each associated light: squared
+                                     # Mahalanobis distance of the detected centre from the light
+                                     # reprojected with the predicted pose, under the predicted
+                                     # pose covariance + detection variance + map error (χ²,
+                                     # 2 dof, 99.9 %); None = off. A light moved in the map (an
+                                     # outdated map) is refused instead of pulling the pose through
+                                     # the Cauchy kernel (docs/trust.md)
+    light_gate_map_sigma: float = 0.3      # m: position error of a mapped light in the gate
+    light_gate_floor_px: float = 3.0       # px: the gate's smallest standard deviation
+    light_max_rejections: int = 3          # a light refused this many times in a row is not used again
     matcher: MatcherConfig = field(default_factory=MatcherConfig)
     use_lights: bool = True
     iterations: int = 1              # smoother updates per frame (a second changed nothing measurable)
@@ -126,6 +136,7 @@ class PoseEstimate:
         GTSAM's tangent order [ω, v] (rad, m), in the vehicle frame.
         border_points: lane-border points used this frame. lights: traffic lights associated.
         cost: final whitened squared error of this frame's perception factors.
+        rejected_lights: associated lights refused by the innovation gate this frame.
     """
 
     timestamp: float
@@ -134,6 +145,7 @@ class PoseEstimate:
     border_points: int
     lights: int
     cost: float
+    rejected_lights: int = 0
 
 
 def point_weight(cfg: LocalizerConfig, n_points: int) -> float:
@@ -183,6 +195,9 @@ class Localizer:
         self._smoother = gtsam.IncrementalFixedLagSmoother(float(self.config.window - 1) + 0.5, params)
         self.matcher.reset()
         self._k = -1
+        self._cov = np.diag(sigma**2)   # covariance of the newest pose (its tangent space)
+        self._strikes: dict[int, int] = {}   # light id -> innovation-gate rejections
+        self.restarts = 0               # times the smoother was restarted (a singular window)
         self._prior = (as_pose3(T), sigma)
         self._last_pose = as_pose3(T)
         self._pending_first = True
@@ -214,15 +229,12 @@ class Localizer:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         stamps = gtsam.FixedLagSmootherKeyTimestampMap()
+        odo_f = None
         if self._pending_first:
             guess = self._prior[0]
+            P_guess = np.diag(self._prior[1] ** 2)
             graph.add(gtsam.PriorFactorPose3(X(k), guess, gtsam.noiseModel.Diagonal.Sigmas(self._prior[1])))
-            if cfg.estimate_scale:
-                values.insert(S, 1.0)
-                graph.add(gtsam.PriorFactorDouble(S, 1.0, gtsam.noiseModel.Isotropic.Sigma(1, cfg.scale_prior_sigma)))
-            if cfg.estimate_yaw_bias:
-                values.insert(B, 0.0)
-                graph.add(gtsam.PriorFactorDouble(B, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, cfg.yaw_bias_prior_sigma)))
+            self._add_scalar_priors(graph, values, 1.0, 0.0)
             self._pending_first = False
         else:
             if odometry is not None:
@@ -236,13 +248,16 @@ class Localizer:
                 sig = np.asarray(cfg.missing_odometry_sigma, dtype=float)
             if (cfg.estimate_scale or cfg.estimate_yaw_bias) and odometry is not None:
                 dt = float(timestamp - self._last_t) if self._last_t is not None else 0.0
-                graph.add(wheel_odometry_factor(X(k - 1), X(k), delta, sig, dt=dt,
-                                                key_scale=S if cfg.estimate_scale else None,
-                                                key_bias=B if cfg.estimate_yaw_bias else None))
-                guess = self._last_pose.compose(corrected_odometry(delta, self.scale, self.yaw_bias, dt))
+                odo_f = wheel_odometry_factor(X(k - 1), X(k), delta, sig, dt=dt,
+                                              key_scale=S if cfg.estimate_scale else None,
+                                              key_bias=B if cfg.estimate_yaw_bias else None)
+                step = corrected_odometry(delta, self.scale, self.yaw_bias, dt)
             else:
-                graph.add(odometry_factor(X(k - 1), X(k), delta, sig))
-                guess = self._last_pose.compose(as_pose3(delta))
+                odo_f = odometry_factor(X(k - 1), X(k), delta, sig)
+                step = as_pose3(delta)
+            guess = self._last_pose.compose(step)
+            Ad = step.inverse().AdjointMap()
+            P_guess = Ad @ self._cov @ Ad.T + np.diag(sig**2)
         values.insert(X(k), guess)
         stamps.insert((X(k), float(k)))
         if cfg.estimate_scale:
@@ -254,35 +269,73 @@ class Localizer:
         if ground_f is not None:
             graph.add(ground_f)
 
-        n_pts, n_lights, lane_f, light_fs = 0, 0, None, []
+        n_pts, n_lights, n_rejected, lane_f, light_fs = 0, 0, 0, None, []
         if perception is not None:
-            lane_f, n_pts, light_fs = self._perception_factors(k, guess, perception)
+            lane_f, n_pts, light_fs, n_rejected = self._perception_factors(k, guess, perception, P_guess)
             if lane_f is not None:
                 graph.add(lane_f)
             for f in light_fs:
                 graph.add(f)
             n_lights = len(light_fs)
-        self._smoother.update(graph, values, stamps)
-        for _ in range(max(0, cfg.iterations - 1)):
-            self._smoother.update()
-        est = self._smoother.calculateEstimate()
+        frame_graph = gtsam.NonlinearFactorGraph(graph)   # this frame's factors but the odometry
+        if odo_f is not None:
+            graph.add(odo_f)
+        try:
+            self._smoother.update(graph, values, stamps)
+            for _ in range(max(0, cfg.iterations - 1)):
+                self._smoother.update()
+            est = self._smoother.calculateEstimate()
+        except (RuntimeError, IndexError):
+            # an under-determined window (GTSAM: indeterminate linear system) or a failed
+            # marginalisation: start a new window at the predicted pose, with its predicted
+            # covariance as the prior, and go on (dead reckoning while nothing else constrains it)
+            est = self._restart(k, guess, P_guess, frame_graph, stamps)
         T = est.atPose3(X(k))
         try:
-            cov = self._smoother.marginalCovariance(X(k))
+            cov = np.asarray(self._smoother.marginalCovariance(X(k)))
         except RuntimeError:
             cov = np.full((6, 6), np.nan)
         cost = 0.0
         for f in ([lane_f] if lane_f is not None else []) + light_fs:
             cost += 2.0 * f.error(est)
         self._last_pose = T
+        self._cov = cov if np.all(np.isfinite(cov)) else P_guess
         if cfg.estimate_scale:
             self.scale = float(est.atDouble(S))
         if cfg.estimate_yaw_bias:
             self.yaw_bias = float(est.atDouble(B))
         self._last_t = float(timestamp)
-        return PoseEstimate(float(timestamp), T.matrix(), np.asarray(cov), n_pts, n_lights, float(cost))
+        return PoseEstimate(float(timestamp), T.matrix(), cov, n_pts, n_lights, float(cost), n_rejected)
 
-    def _perception_factors(self, k: int, guess: gtsam.Pose3, perception: PerceptionOutput):
+    def _add_scalar_priors(self, graph, values, scale: float, yaw_bias: float) -> None:
+        """Insert the odometry scale / yaw-rate bias (those estimated) with their priors."""
+        cfg = self.config
+        if cfg.estimate_scale:
+            values.insert(S, float(scale))
+            graph.add(gtsam.PriorFactorDouble(S, 1.0, gtsam.noiseModel.Isotropic.Sigma(1, cfg.scale_prior_sigma)))
+        if cfg.estimate_yaw_bias:
+            values.insert(B, float(yaw_bias))
+            graph.add(gtsam.PriorFactorDouble(B, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, cfg.yaw_bias_prior_sigma)))
+
+    def _restart(self, k: int, guess: gtsam.Pose3, P_guess: np.ndarray, frame_graph, stamps):
+        """A new smoother holding X(k) at ``guess`` with prior covariance ``P_guess`` and this
+        frame's own factors; returns its estimate."""
+        self.restarts += 1
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self.config.relinearize_threshold)
+        params.relinearizeSkip = 1
+        self._smoother = gtsam.IncrementalFixedLagSmoother(float(self.config.window - 1) + 0.5, params)
+        P = 0.5 * (P_guess + P_guess.T) + 1e-9 * np.eye(6)
+        graph = gtsam.NonlinearFactorGraph(frame_graph)
+        graph.add(gtsam.PriorFactorPose3(X(k), guess, gtsam.noiseModel.Gaussian.Covariance(P)))
+        fresh = gtsam.Values()
+        fresh.insert(X(k), guess)
+        self._add_scalar_priors(graph, fresh, self.scale, self.yaw_bias)
+        self._smoother.update(graph, fresh, stamps)
+        return self._smoother.calculateEstimate()
+
+    def _perception_factors(self, k: int, guess: gtsam.Pose3, perception: PerceptionOutput,
+                            P_guess: np.ndarray | None = None):
         cfg = self.config
         w, h = perception.size
         if (w, h) != (self.camera.width, self.camera.height):
@@ -303,14 +356,23 @@ class Localizer:
                 lane_f = lane_border_factor(X(k), pts, self.camera, cm.sample, cm.cap,
                                             cfg.lane_sigma_px, cfg.lane_cauchy_k, point_weight(cfg, len(pts)))
                 n_pts = len(pts)
-        light_fs = []
+        light_fs, rejected = [], 0
         if cfg.use_lights:   # every frame, so that tracks age and end when lights are passed
+            lights = tuple(t for t in lights if self._strikes.get(t.id, 0) < cfg.light_max_rejections)
             assoc = self.matcher.associate(guess.matrix(), self.camera, lights, perception.detections)
             by_id = {t.id: t for t in lights}
             for a in assoc:
-                light_fs.append(light_factor(X(k), by_id[a.light_id].center, a.center, a.center_var,
-                                             self.camera, cfg.light_cauchy_k))
-        return lane_f, n_pts, light_fs
+                c = by_id[a.light_id].center
+                if P_guess is not None and cfg.light_gate_chi2 is not None:
+                    d2 = light_innovation(self.camera, guess, P_guess, c, a.center, a.center_var,
+                                          cfg.light_gate_map_sigma, cfg.light_gate_floor_px)
+                    if not d2 <= cfg.light_gate_chi2:
+                        self._strikes[a.light_id] = self._strikes.get(a.light_id, 0) + 1
+                        rejected += 1
+                        continue
+                    self._strikes.pop(a.light_id, None)   # only refusals in a row count
+                light_fs.append(light_factor(X(k), c, a.center, a.center_var, self.camera, cfg.light_cauchy_k))
+        return lane_f, n_pts, light_fs, rejected
 
     def _on_road(self, pts: np.ndarray, T: gtsam.Pose3, perception: PerceptionOutput, max_px: float) -> np.ndarray:
         """(M,) bool: points whose projection lies within ``max_px`` of drivable area."""
@@ -320,6 +382,27 @@ class Localizer:
         iu = np.clip(np.round(uv[:, 0]).astype(int), 0, w - 1)
         iv = np.clip(np.round(uv[:, 1]).astype(int), 0, h - 1)
         return dist[iv, iu] <= max_px * sc
+
+
+def light_innovation(camera: PinholeCamera, T: gtsam.Pose3, P: np.ndarray, center_world: np.ndarray,
+                     detection_uv: np.ndarray, detection_var: np.ndarray, map_sigma: float = 0.3,
+                     floor_px: float = 3.0) -> float:
+    """Squared Mahalanobis distance of a detected light centre (2,) from the light's centre (3,)
+    projected with the predicted pose ``T`` whose covariance is ``P`` (6,6, tangent [ω, v]).
+
+    Innovation covariance: J P Jᵀ (J = d uv / dξ) + diag(detection variance) + the map's
+    position error (``map_sigma`` m at the light's depth, f·σ/depth px) + ``floor_px``². Inf
+    when the light is behind the camera.
+    """
+    proj = camera.project(np.asarray(center_world, dtype=float)[None], T.matrix(), jacobian=True)
+    if not proj.depth[0] > 0.1:
+        return float("inf")
+    J = proj.jacobian[0]
+    f = 0.5 * (camera.K[0, 0] + camera.K[1, 1])
+    S = (J @ P @ J.T + np.diag(np.asarray(detection_var, dtype=float))
+         + ((f * map_sigma / proj.depth[0]) ** 2 + floor_px**2) * np.eye(2))
+    nu = np.asarray(detection_uv, dtype=float) - proj.uv[0]
+    return float(nu @ np.linalg.solve(S, nu))
 
 
 def road_surface_factor(index: MapIndex, cfg: LocalizerConfig, key: int, guess: gtsam.Pose3):

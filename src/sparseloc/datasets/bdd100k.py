@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from ..outdir import refuse_incomplete
 from .jsonfile import read_json
 
 TRAFFIC_LIGHT = "traffic light"
@@ -205,6 +206,7 @@ class Bdd100kSet:
         self.split = split
         if not self.root.is_dir():
             raise InputError(self.root, "BDD100K folder not found")
+        refuse_incomplete(self.root)
         img_dir = image_dir(self.root, split)
         if not img_dir.is_dir():
             raise InputError(img_dir, f"split {split!r} not found (no image folder)")

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..outdir import refuse_incomplete
 from .jsonfile import read_json
 from ..geometry import PinholeCamera
 from ..maps import GeoOrigin
@@ -316,6 +317,7 @@ def read_lyft_sequence(root: str | Path, json_path: str | Path | None = None, *,
     root = Path(root).absolute()
     if not root.is_dir():
         raise InputError(root, "dataset folder not found")
+    refuse_incomplete(root)
     tables_dir = Path(json_path).absolute() if json_path is not None else root / DEFAULT_JSON_DIR
     tables = load_tables(tables_dir)
 

@@ -3,19 +3,21 @@
 Lane borders are the physically visible bounds of road lanelets; traffic lights come from
 ``traffic_light`` line strings (their ``height`` tag) and the ``traffic_light`` regulatory
 elements that refer to them. Coordinates are local ENU (``LocalCartesianProjector``) around the
-map origin, which comes from the caller or, when not given, from the centre of the map's own
-latitude/longitude extent.
+map origin, chosen by the rule of :mod:`sparseloc.maps.frame` (:func:`read_map`): the caller's,
+else the map's own ``<geoReference>``, else the centre of the map's latitude/longitude extent.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import MapError
+from .frame import MapFrame, choose_map_frame
 from .model import (
     DEFAULT_LIGHT_HEIGHT,
     GeoOrigin,
@@ -29,6 +31,8 @@ from .model import (
 _RESERVED_LINE_TAGS = ("type", "subtype")
 _RESERVED_LIGHT_TAGS = ("type", "subtype", "height")
 _RESERVED_LANELET_TAGS = ("type", "subtype")
+MAX_ELEVATION = 1e4      # m: a node's ``ele`` beyond this is not on Earth's surface
+MAX_EXTENT_M = 1e6       # m: a map point this far from the origin is an error, not a city
 
 
 def _projector(origin: GeoOrigin):
@@ -38,11 +42,25 @@ def _projector(origin: GeoOrigin):
     return LocalCartesianProjector(Origin(origin.lat, origin.lon, origin.alt))
 
 
-def _scan_osm(path: Path) -> GeoOrigin:
-    """Check that ``path`` is well-formed OSM XML; return the centre of its node extent.
+def _geo_reference(text: str) -> GeoOrigin | None:
+    """The origin ``+lat_0`` / ``+lon_0`` of a PROJ string (a ``<geoReference>``), or None."""
+    vals = dict(re.findall(r"\+(lat_0|lon_0)=([-+0-9.eE]+)", text or ""))
+    try:
+        lat, lon = float(vals["lat_0"]), float(vals["lon_0"])
+    except (KeyError, ValueError):
+        return None
+    if not (np.isfinite(lat) and np.isfinite(lon) and abs(lat) <= 90 and abs(lon) <= 180):
+        return None
+    return GeoOrigin(lat=lat, lon=lon, alt=0.0)
+
+
+def _scan_osm(path: Path) -> tuple[GeoOrigin, GeoOrigin | None]:
+    """Check that ``path`` is well-formed OSM XML with sane coordinates; return the centre of
+    its node extent and the map's own origin (``<geoReference>``, None without one).
 
     Raises:
-        MapError: missing, empty, not XML, not OSM, or no nodes with coordinates.
+        MapError: missing, empty, not XML, not OSM, no nodes, or a node whose lat/lon/ele is
+            missing, not finite or out of range (the node is named).
     """
     if not path.exists():
         raise MapError(path, "file not found")
@@ -55,6 +73,7 @@ def _scan_osm(path: Path) -> GeoOrigin:
     ele_min = np.inf
     without_ele = False
     root_tag = None
+    own = None
     try:
         for event, elem in ET.iterparse(path, events=("start", "end")):
             if event == "start":
@@ -63,21 +82,31 @@ def _scan_osm(path: Path) -> GeoOrigin:
                     if root_tag != "osm":
                         raise MapError(path, f"not an OSM file (root element <{root_tag}>)")
                 continue
+            if elem.tag == "geoReference" and own is None:
+                own = _geo_reference((elem.text or "") + " " + elem.attrib.get("v", ""))
             if elem.tag == "node":
+                nid = elem.attrib.get("id", "?")
                 try:
                     lat, lon = float(elem.attrib["lat"]), float(elem.attrib["lon"])
                 except (KeyError, ValueError):
-                    raise MapError(path, f"node {elem.attrib.get('id', '?')} has no valid lat/lon")
+                    raise MapError(path, f"node {nid} has no valid lat/lon")
+                if not (np.isfinite(lat) and np.isfinite(lon) and abs(lat) <= 90 and abs(lon) <= 180):
+                    raise MapError(path, f"node {nid}: lat/lon ({elem.attrib['lat']}, {elem.attrib['lon']}) "
+                                         "is not finite or out of range")
                 lat_min, lat_max = min(lat_min, lat), max(lat_max, lat)
                 lon_min, lon_max = min(lon_min, lon), max(lon_max, lon)
                 has_ele = False
                 for tag in elem.iter("tag"):
                     if tag.attrib.get("k") == "ele":
                         try:
-                            ele_min = min(ele_min, float(tag.attrib.get("v", "")))
-                            has_ele = True
+                            ele = float(tag.attrib.get("v", ""))
                         except ValueError:
-                            pass
+                            continue
+                        if not (np.isfinite(ele) and abs(ele) <= MAX_ELEVATION):
+                            raise MapError(path, f"node {nid}: elevation {tag.attrib.get('v')} m is not "
+                                                 "finite or not on Earth's surface")
+                        ele_min = min(ele_min, ele)
+                        has_ele = True
                 without_ele |= not has_ele
             if elem.tag in ("node", "way", "relation"):
                 elem.clear()
@@ -90,11 +119,28 @@ def _scan_osm(path: Path) -> GeoOrigin:
         raise MapError(path, "map has no nodes")
     # Lanelet2 reads a node without ``ele`` at height 0: such nodes count as 0 here too
     alt = 0.0 if not np.isfinite(ele_min) else float(min(ele_min, 0.0) if without_ele else ele_min)
-    return GeoOrigin(lat=0.5 * (lat_min + lat_max), lon=0.5 * (lon_min + lon_max), alt=alt)
+    return GeoOrigin(lat=0.5 * (lat_min + lat_max), lon=0.5 * (lon_min + lon_max), alt=alt), own
 
 
-def _points(ls) -> np.ndarray:
-    return np.array([(p.x, p.y, p.z) for p in ls], dtype=float).reshape(-1, 3)
+def _points(ls, path: Path | None = None, name: str = "") -> np.ndarray:
+    """(M,3) points of a Lanelet2 line string; with ``path``, checked to be finite and within
+    :data:`MAX_EXTENT_M` of the origin (else MapError naming the element and its point)."""
+    P = np.array([(p.x, p.y, p.z) for p in ls], dtype=float).reshape(-1, 3)
+    if path is not None:
+        bad = ~np.all(np.isfinite(P) & (np.abs(P) <= MAX_EXTENT_M), axis=1)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise MapError(path, f"{name}: point {ls[i].id} at {P[i].round(1).tolist()} m is not finite or "
+                                 f"lies more than {MAX_EXTENT_M / 1000:.0f} km from the map's origin")
+    return P
+
+
+def _element(path: Path, build):
+    """``build()``, with the model's ValueError (a malformed element) as a MapError."""
+    try:
+        return build()
+    except ValueError as e:
+        raise MapError(path, str(e)) from None
 
 
 def _attrs(attributes, reserved) -> dict[str, str]:
@@ -107,22 +153,39 @@ def _tag(attributes, key: str, default: str = "") -> str:
 
 def read_lanelet2(path: str | os.PathLike, origin: GeoOrigin | None = None, *,
                   require_road: bool = True) -> HdMap:
-    """Load a Lanelet2 OSM map.
-
-    Args:
-        path: the ``.osm`` file.
-        origin: origin of the local frame; default: centre of the map's lat/lon extent, at the
-            lowest ``ele`` of its nodes (a node without ``ele`` is at 0, as Lanelet2 reads it).
-        require_road: raise when the map has no road lanelet (a localization map needs one).
+    """Load a Lanelet2 OSM map about ``origin``; default: the map's own ``<geoReference>``,
+    else the centre of its lat/lon extent at the lowest ``ele`` of its nodes (a node without
+    ``ele`` is at 0, as Lanelet2 reads it). See :func:`read_map` for the whole frame rule.
 
     Raises:
         MapError: one line naming the file and what is wrong with it.
     """
+    return read_map(path, origin, require_road=require_road)[0]
+
+
+def read_map(path: str | os.PathLike, origin: GeoOrigin | None = None,
+             sequence_origin: GeoOrigin | None = None, *,
+             require_road: bool = True) -> tuple[HdMap, MapFrame]:
+    """Load a map in the frame chosen by :func:`~sparseloc.maps.frame.choose_map_frame`.
+
+    Args:
+        path: the Lanelet2 ``.osm`` file.
+        origin: the user's origin (``--origin``); wins over everything.
+        sequence_origin: the drive's own ``map_origin`` (used when ``origin`` is None).
+        require_road: raise when the map has no road lanelet (a localization map needs one).
+    Returns:
+        the map and its :class:`MapFrame` (``source == "extent"``: the caller should say so).
+    Raises:
+        MapError: one line naming the file and what is wrong with it (also for a point that is
+            not finite or lies absurdly far from the origin).
+    """
     import lanelet2
 
     path = Path(path)
-    found_origin = _scan_osm(path)
-    origin = origin or found_origin
+    extent_origin, own = _scan_osm(path)
+    frame = choose_map_frame(origin, sequence_origin, own)
+    origin = frame.origin or extent_origin
+    frame = MapFrame(origin, frame.source)
     try:
         lmap, _errors = lanelet2.io.loadRobust(str(path), _projector(origin))
     except RuntimeError as e:
@@ -142,13 +205,13 @@ def read_lanelet2(path: str | os.PathLike, origin: GeoOrigin | None = None, *,
                 height = float(_tag(a, "height", str(DEFAULT_LIGHT_HEIGHT)))
             except ValueError:
                 raise MapError(path, f"traffic light {ls.id} has a non-numeric height {a['height']!r}")
-            lights[ls.id] = TrafficLight(id=ls.id, points=_points(ls), height=height,
-                                         subtype=_tag(a, "subtype"),
-                                         attributes=_attrs(a, _RESERVED_LIGHT_TAGS))
+            lights[ls.id] = _element(path, lambda: TrafficLight(
+                id=ls.id, points=_points(ls, path, f"traffic light {ls.id}"), height=height,
+                subtype=_tag(a, "subtype"), attributes=_attrs(a, _RESERVED_LIGHT_TAGS)))
         else:
-            lines[ls.id] = LineString(id=ls.id, points=_points(ls), type=typ,
-                                      subtype=_tag(a, "subtype"),
-                                      attributes=_attrs(a, _RESERVED_LINE_TAGS))
+            lines[ls.id] = _element(path, lambda: LineString(
+                id=ls.id, points=_points(ls, path, f"line {ls.id}"), type=typ,
+                subtype=_tag(a, "subtype"), attributes=_attrs(a, _RESERVED_LINE_TAGS)))
 
     rules: dict[int, TrafficLightRule] = {}
     for re in lmap.regulatoryElementLayer:
@@ -166,7 +229,7 @@ def read_lanelet2(path: str | os.PathLike, origin: GeoOrigin | None = None, *,
         left, right = ll.leftBound, ll.rightBound
         for b in (left, right):
             if b.id not in lines:  # a bound with zero points or typed like a light: keep it
-                lines[b.id] = LineString(id=b.id, points=_points(b),
+                lines[b.id] = LineString(id=b.id, points=_points(b, path, f"line {b.id}"),
                                          type=_tag(b.attributes, "type"),
                                          subtype=_tag(b.attributes, "subtype"),
                                          attributes=_attrs(b.attributes, _RESERVED_LINE_TAGS))
@@ -194,7 +257,7 @@ def read_lanelet2(path: str | os.PathLike, origin: GeoOrigin | None = None, *,
     if require_road and not hd.road_lanelets:
         n = len(lanelets)
         raise MapError(path, "map has no road lanelets" + (f" (it has {n} lanelets of other subtypes)" if n else ""))
-    return hd
+    return hd, frame
 
 
 def to_lanelet2_map(hd: HdMap):

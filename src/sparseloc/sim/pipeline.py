@@ -21,6 +21,7 @@ from tqdm import tqdm
 from ..errors import InputError
 from ..geometry import PinholeCamera, forward_camera_extrinsic
 from ..maps import MapIndex, read_lanelet2, write_lanelet2
+from ..outdir import INCOMPLETE_MARKER
 from .city import CityConfig, generate_city
 from .dress import dress_map
 from .drive import DriveConfig, simulate_drive
@@ -73,6 +74,7 @@ def prepare_output(out: Path, overwrite: bool) -> Path:
     if stage.exists():
         shutil.rmtree(stage)
     stage.mkdir(parents=True)
+    (stage / INCOMPLETE_MARKER).write_text("written by sparseloc; removed when the folder is complete\n")
     return stage
 
 
@@ -81,16 +83,19 @@ def commit_output(stage: Path, out: Path, manifest: dict) -> None:
     tmp = stage / (MANIFEST + ".tmp")
     tmp.write_text(json.dumps(manifest, indent=2))
     os.replace(tmp, stage / MANIFEST)
+    (stage / INCOMPLETE_MARKER).unlink()
     if out.exists():
         shutil.rmtree(out)
     os.replace(stage, out)
 
 
-def build_world(seed: int, map_path: str | Path | None = None, city: CityConfig | None = None) -> World:
-    """A generated city, or a dressed real Lanelet2 map."""
+def build_world(seed: int, map_path: str | Path | None = None, city: CityConfig | None = None,
+                origin=None) -> World:
+    """A generated city, or a dressed real Lanelet2 map (read about ``origin``, else by the
+    frame rule of :func:`sparseloc.maps.read_map`)."""
     if map_path is None:
         return generate_city(seed, city)
-    hd = read_lanelet2(map_path)
+    hd = read_lanelet2(map_path, origin)
     return dress_map(hd, seed=seed, name=Path(map_path).stem)
 
 
@@ -99,8 +104,11 @@ def simulate_drive_dataset(out: str | Path, *, seed: int = 0, length_km: float =
                            camera: CameraConfig = CameraConfig(),
                            odometry: OdometryModel = OdometryModel(),
                            city: CityConfig | None = None, overwrite: bool = False,
-                           progress: bool = True) -> dict:
-    """Simulate a drive and write it as a Lyft Level 5 dataset; returns the manifest."""
+                           progress: bool = True, origin=None) -> dict:
+    """Simulate a drive and write it as a Lyft Level 5 dataset; returns the manifest.
+
+    ``origin`` (a GeoOrigin): the frame a real ``map_path`` is read about; it is stored as the
+    drive's ``map_origin``, so that ``localize`` reads the map the same way."""
     from .lyft_writer import LyftWriter
     from .render import Appearance, Renderer, encode_jpeg
 
@@ -113,7 +121,7 @@ def simulate_drive_dataset(out: str | Path, *, seed: int = 0, length_km: float =
     out = Path(out)
     stage = prepare_output(out, overwrite)
     try:
-        world = build_world(seed, map_path, city)
+        world = build_world(seed, map_path, city, origin)
         graph = LaneGraph(world.map)
         signals = SignalPlan(world.map, seed=world.seed)
         try:
