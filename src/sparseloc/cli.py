@@ -362,6 +362,8 @@ def calibration_cmd(data_dir, split, checkpoint, bins, max_images, as_json, plot
     """
     from .perception import DEFAULT_CHECKPOINT
 
+    if plot_path:
+        checked_out(plot_path, "--plot", file=True)
     if checkpoint is None:
         if not DEFAULT_CHECKPOINT.is_file():
             raise InputError(DEFAULT_CHECKPOINT, "no checkpoint ships with this installation: "
