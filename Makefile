@@ -25,6 +25,7 @@ reproduce: $(STAMP)
 	$(VENV)/bin/sparseloc reproduce --out out/reproduce
 
 test: $(STAMP)
+	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -q
 
 bench: $(STAMP)

@@ -25,7 +25,8 @@ from sparseloc.backend.localizer import Localizer, LocalizerConfig  # noqa: E402
 from sparseloc.costmap import CostMapConfig, build_costmap  # noqa: E402
 from sparseloc.datasets import read_lyft_sequence  # noqa: E402
 from sparseloc.maps import MapIndex, read_lanelet2  # noqa: E402
-from sparseloc.run import OraclePerception, odometry_for, step_sigmas  # noqa: E402
+from sparseloc.datasets import sequence_odometry, step_sigmas  # noqa: E402
+from sparseloc.sim.oracle import OraclePerception  # noqa: E402
 from sparseloc.sim.city import CityConfig, generate_city  # noqa: E402
 from sparseloc.sim.pipeline import simulate_drive_dataset  # noqa: E402
 
@@ -44,7 +45,7 @@ class Timer:
 def run_window(seq, hd, index, per, window, timer=None):
     cfg = LocalizerConfig(window=window, costmap_config=CostMapConfig(scale=0.5))
     loc = Localizer(hd, seq.camera, cfg, index)
-    odo, model, _ = odometry_for(seq)
+    odo, model, _ = sequence_odometry(seq)
     sig = step_sigmas(odo, model)
     loc.initialize(seq.timestamps[0], seq.T_world_vehicle[0])
     t0 = time.perf_counter()

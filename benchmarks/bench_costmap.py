@@ -20,7 +20,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from sparseloc.costmap import COMBINE_MODES, CostMapConfig, build_costmap  # noqa: E402
-from sparseloc.perception import ALTERNATIVE, BACKGROUND, DIRECT  # noqa: E402
+from sparseloc.observation import ALTERNATIVE, BACKGROUND, DIRECT  # noqa: E402
 from sparseloc.sim.oracle import oracle_perception  # noqa: E402
 
 TARGET_MS = 2.0

@@ -26,7 +26,8 @@ import numpy as np  # noqa: E402
 
 from sparseloc.geometry import PinholeCamera, forward_camera_extrinsic, pose  # noqa: E402
 from sparseloc.sim.city import CityConfig, generate_city  # noqa: E402
-from sparseloc.sim.ground import (arc_length, build_ground_rasters, lanelet_bounds,  # noqa: E402
+from sparseloc.sim.ground import build_ground_rasters  # noqa: E402
+from sparseloc.sim.shapes import (arc_length, lanelet_bounds,  # noqa: E402
                                   matched_bounds)
 from sparseloc.sim.render import Appearance, Renderer, encode_jpeg  # noqa: E402
 from sparseloc.sim.world import Box3d  # noqa: E402

@@ -10,7 +10,8 @@ from sparseloc.backend.localizer import Localizer, LocalizerConfig
 from sparseloc.costmap import CostMapConfig
 from sparseloc.datasets import read_lyft_sequence
 from sparseloc.maps import MapIndex, TrafficLight, read_lanelet2
-from sparseloc.run import OraclePerception, localize_sequence
+from sparseloc.run import localize_sequence
+from sparseloc.sim.oracle import OraclePerception
 from sparseloc.sim.city import CityConfig
 from sparseloc.sim.pipeline import simulate_drive_dataset
 
@@ -57,7 +58,7 @@ def test_the_odometry_scale_is_estimated(drive):
 def test_the_odometry_yaw_rate_bias_is_estimated(drive):
     """Odometry whose yaw rate reads 0.2 deg/s too far left: with the bias estimated its online
     value comes out near that and the yaw error falls; without, it is not estimated (None)."""
-    from sparseloc.sim.odometry import OdometryModel, emulate_odometry
+    from sparseloc.datasets import OdometryModel, emulate_odometry
 
     seq, hd, index = drive
     bias = np.radians(0.2)
@@ -131,7 +132,7 @@ def test_the_gate_refuses_a_light_far_from_its_prediction_and_then_drops_it(fixt
     reprojection is inside the matcher's association gate but, with a pose known to a few
     centimetres, outside the innovation gate; three refusals in a row and the light is dropped."""
     from sparseloc.geometry import PinholeCamera, forward_camera_extrinsic
-    from sparseloc.perception import Detections, PerceptionOutput
+    from sparseloc.observation import Detections, PerceptionOutput
 
     cam = PinholeCamera.from_fov(640, 360, 70.0, forward_camera_extrinsic(1.6, 0.0, 1.5, np.radians(2.0)))
     light = fixture_map.traffic_lights[20]
@@ -211,18 +212,18 @@ def test_frames_without_a_map_factor_are_counted_and_said(drive, capsys):
 def test_an_interrupted_localize_writes_what_it_has(drive, tmp_path, monkeypatch):
     from click.testing import CliRunner
 
-    from sparseloc import run
     from sparseloc.cli import main
+    from sparseloc.sim import oracle
 
     seq, _, _ = drive
-    orig = run.OraclePerception.__call__
+    orig = oracle.OraclePerception.__call__
 
     def stop_at_20(self, k, path):
         if k == 20:
             raise KeyboardInterrupt
         return orig(self, k, path)
 
-    monkeypatch.setattr(run.OraclePerception, "__call__", stop_at_20)
+    monkeypatch.setattr(oracle.OraclePerception, "__call__", stop_at_20)
     r = CliRunner().invoke(main, ["localize", "--sequence", str(seq.root), "--oracle", "--out", str(tmp_path / "o")])
     assert r.exit_code == 130
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())
@@ -238,7 +239,7 @@ def test_empty_frames_and_bad_inputs(drive):
     loc.initialize(seq.timestamps[0], seq.T_world_vehicle[0])
     est = loc.step(seq.timestamps[0], None, None)                 # no perception at all
     assert np.all(np.isfinite(est.pose)) and est.border_points == 0
-    from sparseloc.perception import Detections, PerceptionOutput
+    from sparseloc.observation import Detections, PerceptionOutput
 
     empty = PerceptionOutput(np.stack([np.zeros((360, 640)), np.zeros((360, 640)), np.ones((360, 640))]),
                              np.full((360, 640), 0.05), Detections())
@@ -385,9 +386,9 @@ def test_single_image_with_the_road_plane_pins_height_and_pitch(drive):
     """The road-surface factor in a single-image alignment: from starts off by ±0.3 m and ±3°
     the height and pitch come out on the map's road (lane borders alone pin them weakly)."""
     from sparseloc.backend.localizer import localize_single_frame
-    from sparseloc.evaluation.single_frame import perturbations, prior_sigma_for
+    from sparseloc.experiments.single_frame import perturbations, prior_sigma_for
     from sparseloc.geometry import pose_error
-    from sparseloc.run import OraclePerception
+    from sparseloc.sim.oracle import OraclePerception
 
     seq, hd, index = drive
     orc = OraclePerception(seq, index, seed=0)

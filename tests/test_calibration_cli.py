@@ -19,7 +19,7 @@ import sparseloc.perception as perception_pkg
 from sparseloc.cli import main
 from sparseloc.perception.calibration import average_precision_50, box_iou
 from sparseloc.perception.inference import Perception
-from sparseloc.perception.output import Detections, PerceptionOutput
+from sparseloc.observation import Detections, PerceptionOutput
 from sparseloc.perception.train import train
 from sparseloc.perception.validation import ValidationAccumulator
 from test_perception_train import TC, make_set, tiny_cfg

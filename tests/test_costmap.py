@@ -12,7 +12,7 @@ import pytest
 from sparseloc.costmap import (COMBINE_MODES, CostMapConfig, build_costmap, costmap_d,
                                costmap_dplus, costmap_from_array, otsu_uint8, uncertainty_borders)
 from sparseloc.costmap.borders import uncertainty_to_uint8
-from sparseloc.perception import ALTERNATIVE, BACKGROUND, DIRECT, PerceptionOutput
+from sparseloc.observation import ALTERNATIVE, BACKGROUND, DIRECT, PerceptionOutput
 from sparseloc.sim.oracle import OracleConfig, oracle_perception
 
 H, W = 180, 320

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from sparseloc.evaluation.figures import (FramePanel, border_fragments, edge_widths, plot_reprojection,
+from sparseloc.experiments.figures import (FramePanel, border_fragments, edge_widths, plot_reprojection,
                                           plot_softmax_vs_evidential, tint)
 from sparseloc.geometry import PinholeCamera
 from sparseloc.maps import MapIndex
-from sparseloc.perception import Detections, PerceptionOutput
+from sparseloc.observation import Detections, PerceptionOutput
 
 from conftest import build_fixture_map
 

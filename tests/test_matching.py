@@ -21,7 +21,7 @@ from sparseloc.matching import (
     box_center_variance,
     gated_assignment,
 )
-from sparseloc.perception.output import Detections
+from sparseloc.observation import Detections
 
 LANE_Y = -1.75
 CAM = PinholeCamera.from_fov(640, 360, 70.0)

@@ -22,7 +22,8 @@ from torch.utils.data import DataLoader
 from sparseloc.perception.data import BddPerceptionDataset, collate
 from sparseloc.perception.inference import Perception
 from sparseloc.perception.recalibration import Recalibration
-from sparseloc.perception.train import _seed_for, distributed_env, evaluate
+from sparseloc.perception.distributed import distributed_env
+from sparseloc.perception.train import epoch_seed, evaluate
 from test_perception_train import make_set, write_tiny_preset
 
 EPOCHS, SEED, N_TRAIN = 2, 5, 4
@@ -122,7 +123,7 @@ def test_processes_see_disjoint_halves_of_the_single_process_shuffle(ddp_run):
         assert len(got[0]) == len(got[1]) == N_TRAIN // 2
         assert set(got[0]).isdisjoint(got[1])
         assert sorted(got[0] + got[1]) == names
-        perm = torch.randperm(N_TRAIN, generator=torch.Generator().manual_seed(_seed_for(SEED, epoch))).tolist()
+        perm = torch.randperm(N_TRAIN, generator=torch.Generator().manual_seed(epoch_seed(SEED, epoch))).tolist()
         order = [names[i] for i in perm]
         assert got[0] == order[0::2] and got[1] == order[1::2]
 

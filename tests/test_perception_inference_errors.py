@@ -14,7 +14,7 @@ from sparseloc.errors import InputError
 from sparseloc.perception.config import load_config, override
 from sparseloc.perception.inference import ImageError, Perception
 from sparseloc.perception.model import EvidentialMultiTaskNet
-from sparseloc.perception.train import CHECKPOINT_FORMAT, config_to_dict
+from sparseloc.perception.checkpoint import CHECKPOINT_FORMAT, config_to_dict
 
 from conftest import tiny_network
 

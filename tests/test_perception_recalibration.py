@@ -13,9 +13,9 @@ from sparseloc.cli import main
 from sparseloc.errors import InputError
 from sparseloc.perception.calibration import ENCEAccumulator
 from sparseloc.perception.inference import Perception
+from sparseloc.perception.jobs import recalibrate_checkpoint
 from sparseloc.perception.recalibration import (Recalibration, dirichlet_mean, ece_of, ence_of,
-                                                fit_evidence_scale, fit_variance_map,
-                                                recalibrate_checkpoint)
+                                                fit_evidence_scale, fit_variance_map)
 
 from test_perception_train import train_tiny
 

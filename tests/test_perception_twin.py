@@ -8,7 +8,8 @@ import torch
 
 from sparseloc.errors import InputError
 from sparseloc.perception.inference import Perception
-from sparseloc.perception.twin import export_checkpoint, train_softmax_twin
+from sparseloc.perception.checkpoint import export_checkpoint
+from sparseloc.perception.twin import train_softmax_twin
 
 from test_perception_train import train_tiny
 

@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from sparseloc.evaluation.reproduce import TABLE2_ROWS, ReproduceConfig, read_trials_csv, reproduce
+from sparseloc.experiments.reproduce import (TABLE2_ROWS, ReproduceConfig, StageCache, Stages, code_digest,
+                                             read_trials_csv, reproduce)
 from sparseloc.perception import DEFAULT_CHECKPOINT
 
 pytestmark = pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no shipped checkpoint")
@@ -107,3 +108,36 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path):
 
     with pytest.raises(InputError, match="nope.pt"):
         reproduce(tmp_path, ReproduceConfig(checkpoint=str(tmp_path / "nope.pt")), progress=False, log=lambda s: None)
+
+
+def test_a_stage_recomputes_when_a_source_byte_changes(tmp_path):
+    """The stage cache is keyed on the code: a copy of the package with one byte changed has
+    another digest, and a stage cached under the old one runs again (and only then)."""
+    import shutil
+    from pathlib import Path
+
+    import sparseloc
+
+    pkg = tmp_path / "sparseloc"
+    shutil.copytree(Path(sparseloc.__file__).parent, pkg, ignore=shutil.ignore_patterns("__pycache__", "weights"))
+    before = code_digest(pkg)
+    assert before == code_digest(Path(sparseloc.__file__).parent)
+    out = tmp_path / "out"
+    out.mkdir()
+    calls = []
+
+    def stage():
+        calls.append(1)
+        (out / "result.txt").write_text(str(len(calls)))
+
+    def run(code):
+        return Stages(StageCache(out), lambda s: None, code).run(
+            "network", {"seed": 1}, [out / "result.txt"], stage, step="[1/1]", doing="computing", what="result")
+
+    assert run(before) and not run(before)           # computed once, then reused
+    src = pkg / "backend" / "localizer.py"
+    src.write_bytes(src.read_bytes().replace(b"window: int = 10", b"window: int = 11", 1))
+    after = code_digest(pkg)
+    assert after != before
+    assert run(after) and len(calls) == 2             # the code changed: recomputed
+    assert not run(after)

@@ -149,14 +149,14 @@ def test_perception_set_is_deterministic(tmp_path):
 
 
 def test_bdd_attributes_follow_the_rendered_look():
-    from sparseloc.sim.pipeline import _bdd_attributes
+    from sparseloc.sim.pipeline import bdd_attributes
     from sparseloc.sim.render import Appearance
 
     rng = np.random.default_rng(0)
     seen = set()
     for _ in range(40):
         look = Appearance.random(rng)
-        a = _bdd_attributes(look)
+        a = bdd_attributes(look)
         seen.add((look.name, a["weather"], a["timeofday"]))
     assert seen == {("day", "clear", "daytime"), ("dusk", "clear", "dawn/dusk"),
                     ("overcast", "overcast", "daytime")}

@@ -5,7 +5,7 @@ from sparseloc.geometry import as_pose3, pose_error, rot_to_ypr
 from sparseloc.sim.city import CityConfig, generate_city
 from sparseloc.sim.drive import FRONT_OVERHANG, DriveConfig, simulate_drive
 from sparseloc.sim.lanegraph import LaneGraph
-from sparseloc.sim.odometry import OdometryModel, emulate_odometry, integrate
+from sparseloc.datasets import OdometryModel, emulate_odometry, integrate
 from sparseloc.sim.signals import SignalPlan
 
 

@@ -1,7 +1,7 @@
 import cv2
 import numpy as np
 
-from sparseloc.perception import BACKGROUND, DIRECT
+from sparseloc.observation import BACKGROUND, DIRECT
 from sparseloc.sim.oracle import OracleConfig, oracle_detections, oracle_perception
 
 

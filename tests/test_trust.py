@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import xml.etree.ElementTree as ET
 
 import gtsam
@@ -16,7 +15,7 @@ from click.testing import CliRunner
 from sparseloc.backend.localizer import Localizer, LocalizerConfig, light_innovation
 from sparseloc.cli import main
 from sparseloc.errors import MapError
-from sparseloc.maps import GeoOrigin, MapIndex, choose_map_frame, read_lanelet2, read_map, write_lanelet2
+from sparseloc.maps import GeoOrigin, choose_map_frame, read_lanelet2, read_map, write_lanelet2
 from sparseloc.outdir import INCOMPLETE_MARKER
 from sparseloc.threads import default_threads, set_threads
 

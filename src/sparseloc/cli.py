@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import sys
 
 import click
 
 from . import __version__
-from .errors import FrameError, InputError, LocalizationError
+from .errors import InputError, LocalizationError
 
 
 class _Group(click.Group):
@@ -106,10 +105,8 @@ def read_map_for(map_path, origin=None, sequence_origin=None):
     from .maps import read_map
 
     hd, frame = read_map(map_path, origin, sequence_origin)
-    if frame.source == "extent":
-        o = frame.origin
-        click.echo(f"note: {map_path}: no --origin and no map_origin in the sequence; reading the map "
-                   f"about {frame.describe().split(' (')[0]} (lat {o.lat:.7f}, lon {o.lon:.7f})", err=True)
+    if frame.note(map_path):
+        click.echo(frame.note(map_path), err=True)
     return hd
 
 
@@ -208,15 +205,9 @@ def localize_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, window
     stderr). A drive that does not start on the map's roads stops before the first frame.
     Ctrl-C writes the frames done so far (metrics.json: interrupted).
     """
-    from pathlib import Path
-
-    from .backend.localizer import LocalizerConfig
-    from .datasets import read_lyft_sequence
     from .errors import Interrupted
-    from .maps import MapIndex
-    from .run import NetworkPerception, OraclePerception, localize_sequence, write_results
-
     from .perception import DEFAULT_CHECKPOINT
+    from .run import LocalizeOptions, localize_job
 
     if oracle and checkpoint is not None:
         raise click.UsageError("choose one perception: --oracle or --checkpoint CKPT")
@@ -226,44 +217,19 @@ def localize_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, window
             raise InputError(DEFAULT_CHECKPOINT, "no network ships with this installation: "
                                                  "pass --checkpoint CKPT or --oracle")
         checkpoint = str(DEFAULT_CHECKPOINT)
-    seq = read_lyft_sequence(sequence)
-    mp = map_path or seq.map_path
-    if mp is None:
-        raise InputError(sequence, "no map.osm in the sequence: pass --map MAP.osm")
-    hd = read_map_for(mp, origin, seq.map_origin)
-    index = MapIndex(hd)
-    cfg = LocalizerConfig(window=window, costmap=costmap.lower(), use_lights=not no_lights,
-                          estimate_yaw_bias=yaw_bias)
-    if no_ground:
-        cfg = dataclasses.replace(cfg, ground_sigma=None)
-    perception = (OraclePerception(seq, index, seed=seed) if oracle
-                  else NetworkPerception(checkpoint, camera_hw=(seq.camera.height, seq.camera.width)))
-    extra = {"costmap": costmap.lower(), "window": window, "perception": "oracle" if oracle else str(checkpoint)}
+    opts = LocalizeOptions(sequence, out, "oracle" if oracle else checkpoint, map_path=map_path, origin=origin,
+                           costmap=costmap, window=window, use_lights=not no_lights, ground=not no_ground,
+                           yaw_bias=yaw_bias, skip_bad_frames=skip_bad_frames, seed=seed)
     try:
-        res = localize_sequence(seq, hd, perception, cfg, seed=seed, index=index,
-                                skip_bad_frames=skip_bad_frames)
+        res, m = localize_job(opts, note=lambda line: click.echo(line, err=True))
     except Interrupted as e:
-        if e.partial:
-            write_results(Path(out), seq, e.partial["estimate"], {**extra, "interrupted": True,
-                                                                  "stopped_at_frame": e.frame})
-            click.echo(f"interrupted at frame {e.frame}: the results of frames 0-{e.frame - 1} are in {out} "
-                       "(metrics.json: interrupted)", err=True)
-        else:
-            click.echo("interrupted before the first frame: nothing written", err=True)
+        click.echo(f"interrupted at frame {e.frame}: the results of frames 0-{e.frame - 1} are in {out} "
+                   "(metrics.json: interrupted)" if e.partial else "interrupted before the first frame: "
+                   "nothing written", err=True)
         sys.exit(130)
-    except (FrameError, LocalizationError) as e:
-        if not e.partial:
-            raise
-        k = len(e.partial["estimate"].timestamps)
-        write_results(Path(out), seq, e.partial["estimate"], {**extra, "stopped_at_frame": k, "error": str(e)})
-        hint = ("; rerun with --skip-bad-frames to localize through unusable images by odometry alone"
-                if isinstance(e, FrameError) else "")
-        msg = f"{e}; stopped at frame {k}, the results of frames 0-{k - 1} are in {out}{hint}"
-        raise (InputError(None, msg) if isinstance(e, FrameError) else LocalizationError(msg)) from None
     if res.odometry_emulated:
         click.echo("the sequence has no odometry: emulated it from the ground-truth poses "
                    "(velocity motion model, default noise)", err=True)
-    m = write_results(Path(out), seq, res, extra)
     if "mae" in m:
         mae = m["mae"]
         click.echo(f"{m['frames']} frames  MAE lon {mae['lon']:.3f} m  lat {mae['lat']:.3f} m  "
@@ -370,7 +336,7 @@ def calibration_cmd(data_dir, split, checkpoint, bins, max_images, as_json, plot
                                                  "pass --checkpoint CKPT (a checkpoint.pt of sparseloc train)")
         checkpoint = DEFAULT_CHECKPOINT
 
-    from .perception.validation import calibrate
+    from .perception.jobs import calibrate
 
     res, summary = calibrate(checkpoint, data_dir, split, bins=bins, max_images=max_images, plot=plot_path)
     if as_json:
@@ -417,7 +383,7 @@ def recalibrate_cmd(checkpoint, data_dir, split, out, max_images, bins) -> None:
     `sparseloc train` does this on its val split after the last epoch; run it again after
     fine-tuning or to fit on other data. Every command that loads the checkpoint applies it.
     """
-    from .perception.recalibration import recalibrate_checkpoint
+    from .perception.jobs import recalibrate_checkpoint
 
     if out is not None:
         checked_out(out, file=True)
@@ -527,7 +493,7 @@ def simulate_preview_cmd(dataset, out, frames) -> None:
 def _reproduce(out, quick, seed, checkpoint) -> None:
     from pathlib import Path
 
-    from .evaluation.reproduce import (ReproduceConfig, calibration_markdown, reproduce, table1_markdown,
+    from .experiments.reproduce import (ReproduceConfig, calibration_markdown, reproduce, table1_markdown,
                                        table2_markdown)
 
     checked_out(out)
@@ -606,7 +572,7 @@ def softmax_twin_cmd(checkpoint, data_dir, out, iterations, seed) -> None:
 @threads_option
 def export_checkpoint_cmd(src, dst, fp32) -> None:
     """Strip a training checkpoint to what inference needs (weights, config), float16 by default."""
-    from .perception.twin import export_checkpoint
+    from .perception.checkpoint import export_checkpoint
 
     checked_out(dst, "OUT.pt", file=True)
     r = export_checkpoint(src, dst, half=not fp32)

@@ -8,6 +8,7 @@ metrics and the error plot.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -15,54 +16,23 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Mapping
 
-import cv2
 import gtsam
 import numpy as np
 from tqdm import tqdm
 
 from .backend.localizer import DEFAULT_PRIOR_SIGMA, Localizer, LocalizerConfig, localize_single_frame
-from .datasets import read_odometry_model
+from .datasets import read_lyft_sequence, sequence_odometry, step_sigmas
 from .datasets.sequence import Odometry, Sequence
 from .errors import FrameError, InputError, Interrupted, LocalizationError
 from .evaluation import trajectory_metrics, write_tum
 from .evaluation.metrics import errors_along
 from .evaluation.plots import plot_errors_along
-from .geometry import rot_to_ypr
-from .maps import MapIndex
-from .perception import PerceptionOutput
-from .sim.odometry import OdometryModel, emulate_odometry
-from .sim.oracle import marking_mask, oracle_perception
+from .maps import GeoOrigin, MapIndex, read_map
+from .observation import PerceptionOutput
+from .sim.oracle import OraclePerception
 
-GROUNDTRUTH = "groundtruth"
 NO_MAP_WARN_FRAMES = 25       # frames in a row without a map factor before the run warns (5 s at 5 Hz)
 OVERLAP_CHECK_M = 50.0        # m of the dead-reckoned start that must lie on the map's roads
-
-
-class OraclePerception:
-    """Perception from the simulator's ground truth of a sequence (``DIR/groundtruth``): the
-    drivable labels and light boxes, plus the map's lane borders drawn with the true pose."""
-
-    def __init__(self, seq: Sequence, index: MapIndex, seed: int = 0):
-        self.root = Path(seq.root)
-        self.seq = seq
-        self.index = index
-        gt = self.root / GROUNDTRUTH
-        if not (gt / "lights.json").is_file() or not (gt / "drivable").is_dir():
-            raise InputError(gt, "no simulator ground truth here: --oracle needs a simulated drive "
-                                 "(sparseloc simulate drive); use --checkpoint for real data")
-        self.lights = json.loads((gt / "lights.json").read_text())
-        self.seed = seed
-
-    def __call__(self, k: int, image_path: Path) -> PerceptionOutput:
-        lab_path = self.root / GROUNDTRUTH / "drivable" / f"{k:06d}.png"
-        lab = cv2.imread(str(lab_path), cv2.IMREAD_UNCHANGED)
-        if lab is None:
-            raise InputError(lab_path, "missing or unreadable ground-truth label")
-        ls = self.lights[k]["lights"] if k < len(self.lights) else []
-        boxes = np.array([x["box"] for x in ls], dtype=float).reshape(-1, 4)
-        occ = np.array([x["occluded"] for x in ls], dtype=float)
-        marks = marking_mask(self.index, self.seq.camera, self.seq.T_world_vehicle[k], lab)
-        return oracle_perception(lab, boxes, occ, seed=int(self.seed * 1_000_003 + k), markings=marks)
 
 
 class NetworkPerception:
@@ -96,30 +66,6 @@ class LocalizationResult:
     rejected_lights: int = 0               # light associations refused by the innovation gate
 
 
-def odometry_for(seq: Sequence, seed: int = 0) -> tuple[Odometry, OdometryModel, bool]:
-    """The sequence's odometry and its noise model, or odometry emulated from the ground truth."""
-    model_dict = read_odometry_model(seq.root / "odometry.txt") if (seq.root / "odometry.txt").exists() else None
-    model = OdometryModel()
-    if model_dict:   # the simulator's own model; another tool's header is ignored (default noise)
-        try:
-            model = OdometryModel(**{**model_dict, "alpha": tuple(model_dict["alpha"])})
-        except (TypeError, KeyError, ValueError):
-            pass
-    if seq.odometry is not None:
-        return seq.odometry, model, False
-    if seq.T_world_vehicle is None:
-        raise InputError(seq.root, "the sequence has neither odometry nor ground-truth poses to emulate it from")
-    return emulate_odometry(seq.T_world_vehicle, seq.timestamps, model, seed=seed), model, True
-
-
-def step_sigmas(odo: Odometry, model: OdometryModel) -> np.ndarray:
-    """(M,6) per-step sigmas of the odometry factor from the model at the measured motion."""
-    dt = odo.t_to - odo.t_from
-    v = np.linalg.norm(odo.deltas[:, :2, 3], axis=1) / dt
-    w = rot_to_ypr(odo.deltas[:, :3, :3])[:, 0] / dt
-    return np.stack([model.step_sigma(a, b, c) for a, b, c in zip(v, w, dt)])
-
-
 def initial_pose(seq: Sequence, seed: int = 0, init_noise: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The prior pose every run of ``seq`` starts from (the first ground-truth pose with seeded
     noise, a GNSS fix) and the sigmas of that noise (default DEFAULT_PRIOR_SIGMA / 2)."""
@@ -135,7 +81,7 @@ def dead_reckoning(seq: Sequence, seed: int = 0, init_noise: np.ndarray | None =
     previous pose. Covariances are NaN (not estimated)."""
     if seq.T_world_vehicle is None:
         raise InputError(seq.root, "no ground-truth poses: an initial pose is needed")
-    odo, _, emulated = odometry_for(seq, seed)
+    odo, _, emulated = sequence_odometry(seq, seed)
     T, _ = initial_pose(seq, seed, init_noise)
     step_of = {round(float(t), 6): i for i, t in enumerate(odo.t_to)}
     N = len(seq)
@@ -240,7 +186,7 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
         raise InputError(seq.root, "no ground-truth poses: an initial pose is needed (not supported yet)")
     if not configs:
         raise ValueError("no localizer configs")
-    odo, model, emulated = odometry_for(seq, seed)
+    odo, model, emulated = sequence_odometry(seq, seed)
     sig = step_sigmas(odo, model)
     T0, noise_sigma = initial_pose(seq, seed, init_noise)
     index = index or MapIndex(hd)
@@ -359,3 +305,74 @@ def write_results(out: Path, seq: Sequence, res: LocalizationResult, extra: dict
     tmp.write_text(json.dumps(metrics, indent=2))
     os.replace(tmp, out / "metrics.json")
     return metrics
+
+
+@dataclass(frozen=True)
+class LocalizeOptions:
+    """What ``sparseloc localize`` is asked for (see its ``--help``).
+
+    ``perception``: ``"oracle"`` (the simulator's ground truth, degraded) or a checkpoint path.
+    ``origin``: a GeoOrigin for the map's frame (None: the frame rule of
+    :func:`sparseloc.maps.choose_map_frame`)."""
+
+    sequence: str | Path
+    out: str | Path
+    perception: str | Path
+    map_path: str | Path | None = None
+    origin: GeoOrigin | None = None
+    costmap: str = "d+"
+    window: int = 10
+    use_lights: bool = True
+    ground: bool = True
+    yaw_bias: bool = False
+    skip_bad_frames: bool = False
+    seed: int = 0
+
+
+def localize_job(opts: LocalizeOptions, note: Callable[[str], None] = lambda s: None
+                 ) -> tuple[LocalizationResult, dict]:
+    """The main job: read the drive and its map, localize every frame, write the results.
+
+    ``note`` receives what the user should be told on the way (the map's frame when it falls
+    back to the extent centre). Returns the result and the metrics written to ``metrics.json``.
+
+    Raises:
+        InputError: bad sequence, map, checkpoint; a drive outside the map; an unusable frame
+            (the frames before it are written first, ``stopped_at_frame`` in the metrics).
+        LocalizationError: the back end could not go on (the frames before are written).
+        Interrupted: Ctrl-C / SIGTERM (the frames done are written, ``interrupted: true``).
+    """
+    oracle = str(opts.perception) == "oracle"
+    seq = read_lyft_sequence(opts.sequence)
+    mp = opts.map_path or seq.map_path
+    if mp is None:
+        raise InputError(opts.sequence, "no map.osm in the sequence: pass --map MAP.osm")
+    hd, frame = read_map(mp, opts.origin, seq.map_origin)
+    if frame.note(mp):
+        note(frame.note(mp))
+    index = MapIndex(hd)
+    cfg = LocalizerConfig(window=opts.window, costmap=opts.costmap.lower(), use_lights=opts.use_lights,
+                          estimate_yaw_bias=opts.yaw_bias)
+    if not opts.ground:
+        cfg = dataclasses.replace(cfg, ground_sigma=None)
+    perception = (OraclePerception(seq, index, seed=opts.seed) if oracle
+                  else NetworkPerception(opts.perception, camera_hw=(seq.camera.height, seq.camera.width)))
+    extra = {"costmap": cfg.costmap, "window": opts.window, "perception": "oracle" if oracle else str(opts.perception)}
+    out = Path(opts.out)
+    try:
+        res = localize_sequence(seq, hd, perception, cfg, seed=opts.seed, index=index,
+                                skip_bad_frames=opts.skip_bad_frames)
+    except Interrupted as e:
+        if e.partial:
+            write_results(out, seq, e.partial["estimate"], {**extra, "interrupted": True, "stopped_at_frame": e.frame})
+        raise
+    except (FrameError, LocalizationError) as e:
+        if not e.partial:
+            raise
+        k = len(e.partial["estimate"].timestamps)
+        write_results(out, seq, e.partial["estimate"], {**extra, "stopped_at_frame": k, "error": str(e)})
+        hint = ("; rerun with --skip-bad-frames to localize through unusable images by odometry alone"
+                if isinstance(e, FrameError) else "")
+        msg = f"{e}; stopped at frame {k}, the results of frames 0-{k - 1} are in {out}{hint}"
+        raise (InputError(None, msg) if isinstance(e, FrameError) else LocalizationError(msg)) from None
+    return res, write_results(out, seq, res, extra)

@@ -1,4 +1,4 @@
-"""Factors of the pose graph (PAPER §5), each one small function filling its Jacobian.
+"""Factors of the pose graph (Petek et al. 2022, §5), each one small function filling its Jacobian.
 
 * Lane borders: one factor per frame, one residual per visible map border point: the cost map
   at its projection, under a Cauchy kernel applied per point (a whitened residual

@@ -1,4 +1,4 @@
-"""Streaming localizer: a sliding-window pose graph over the last N frames (PAPER §5).
+"""Streaming localizer: a sliding-window pose graph over the last N frames (Petek et al. 2022, §5).
 
 Each frame adds its pose, the odometry ``BetweenFactorPose3`` from the previous pose, one
 lane-border factor (cost map at the projections of the visible map border points), one factor
@@ -20,7 +20,7 @@ from ..costmap import CostMapConfig, build_costmap
 from ..geometry import PinholeCamera, as_matrix, as_pose3
 from ..maps import HdMap, MapIndex
 from ..matching import LightMatcher, MatcherConfig
-from ..perception import PerceptionOutput
+from ..observation import PerceptionOutput
 from .factors import (
     corrected_odometry,
     ground_factor,
@@ -45,76 +45,43 @@ B = gtsam.symbol("b", 0)   # the wheel-odometry yaw-rate bias (rad/s)
 
 @dataclass(frozen=True)
 class LocalizerConfig:
-    """Back-end knobs; defaults chosen by measurement on simulated drives (see the README)."""
+    """Back-end knobs. The defaults were chosen by measurement on the tuning drives; why each
+    value is what it is: docs/backend.md ("Why the defaults")."""
 
-    window: int = 10                 # 5, 10 and 20 measured the same on a 2.6 km tuning drive
-    costmap: str = "d+"
+    window: int = 10                 # poses in the sliding window
+    costmap: str = "d+"              # "d+" (from the uncertainty) or "d" (arg-max borders)
     costmap_config: CostMapConfig = field(default_factory=CostMapConfig)
     lane_sigma_px: float = 8.0       # cost (px) of one standard deviation (pose graph)
     lane_cauchy_k: float = 3.0       # Cauchy scale, in standard deviations
     max_points: int = 300            # border points per frame (evenly subsampled)
-    border_range: float = 45.0       # m
+    border_range: float = 45.0       # m: map border points farther from the camera are not used
     image_margin: float = 10.0       # px: border points must project this far inside the image
-                                     # (the cost map ramps to its cap outside: points near the edge
-                                     # would be pulled into the image)
-    occlusion_px: float = 10.0       # drop border points that project farther than this from any
-                                     # drivable pixel: something (a car) hides the road there, and
-                                     # its outline would pull the hidden points onto it. 6 px (the
-                                     # former value) also dropped the border ends at junctions,
-                                     # where the network's drivable area falls short of the kerb
-                                     # corners, and with them the longitudinal cue before a turn:
-                                     # on tuning drive 12 one start in five (seed 2) entered the
-                                     # first turn 1.5 m short and left it one lane over (D+ MAE lat
-                                     # 1.34 m); 10 px: 0.15 m, the other starts and drive 11 the same
-    effective_points: float = 2.0    # border points are correlated: the frame counts as this many
-                                     # independent ones (each residual weighs sqrt(this / M)).
-                                     # 5 and 8 px (formerly 30 and 4) on tuning drive 11 (1.2 km,
-                                     # 806 frames): network D+ MAE lat 7.3 m -> 1.2 m, oracle
-                                     # 0.016 -> 0.022 m; single images keep 4 px (their stages).
-                                     # With the road-surface factor, 2 (drive 11, network D+):
-                                     # MAE lat 0.50 / 0.40 / 0.37 m, lon 0.76 / 0.57 / 0.51 m at 5 / 3 / 2
-    single_frame_effective_points: float = 10.0   # the same for one image alone (Table I): there
-                                     # the prior is the only other information
-    light_range: float = 80.0        # m: lights farther away are not used. 50 m (the paper's
-                                     # detection range) helped D+ on tuning drive 11 (five starts,
-                                     # MAE lon 0.26-0.33 -> 0.19-0.22 m) but the oracle lost the
-                                     # lane at 65 m (drive 11, 2 of 3 starts) and at 50 m (the
-                                     # held-out drive), never at 80 m
-    light_cauchy_k: float = 3.0
-    light_gate_chi2: float | None = 13.8   # innovation gate of each associated light: squared
-                                     # Mahalanobis distance of the detected centre from the light
-                                     # reprojected with the predicted pose, under the predicted
-                                     # pose covariance + detection variance + map error (χ²,
-                                     # 2 dof, 99.9 %); None = off. A light moved in the map (an
-                                     # outdated map) is refused instead of pulling the pose through
-                                     # the Cauchy kernel (docs/trust.md)
+    occlusion_px: float = 10.0       # px: border points projecting farther than this from any
+                                     # drivable pixel are dropped (something hides the road there)
+    effective_points: float = 2.0    # the frame's border points count as this many independent
+                                     # ones (each residual weighs sqrt(this / M))
+    single_frame_effective_points: float = 10.0   # the same for one image alone (Table I)
+    light_range: float = 80.0        # m: lights farther away are not used
+    light_cauchy_k: float = 3.0      # Cauchy scale of a light's reprojection residual
+    light_gate_chi2: float | None = 13.8   # innovation gate of each associated light (squared
+                                     # Mahalanobis distance, χ² 2 dof 99.9 %); None = off
     light_gate_map_sigma: float = 0.3      # m: position error of a mapped light in the gate
     light_gate_floor_px: float = 3.0       # px: the gate's smallest standard deviation
     light_max_rejections: int = 3          # a light refused this many times in a row is not used again
     matcher: MatcherConfig = field(default_factory=MatcherConfig)
     use_lights: bool = True
-    iterations: int = 1              # smoother updates per frame (a second changed nothing measurable)
+    iterations: int = 1              # smoother updates per frame
     relinearize_threshold: float = 0.005
     odometry_sigma: tuple[float, ...] | None = None   # per step [ω (3) rad, v (3) m]; None: from the data
     estimate_scale: bool = True      # estimate the wheel-odometry scale (tyre radius) online
-    scale_prior_sigma: float = 0.02  # prior on that scale around 1 (a tyre radius is known to ~2 %).
-                                     # 0.03 let the borders of the first straight pull the scale
-                                     # to 0.955 (truth 0.985) on tuning drive 12; the lon drift then
-                                     # turned into a lane jump at the first junction (network D+
-                                     # MAE lat 1.38 m; 0.02: 0.09 m; drive 11 and oracle unchanged)
-    estimate_yaw_bias: bool = False  # estimate the odometry's yaw-rate bias (rad/s) online: a
-                                     # 0.2 deg/s bias comes out at 0.19-0.22 deg/s (0.3 km, oracle;
-                                     # yaw MAE 0.44 -> 0.12 deg). Off: with the simulator's 0.02 deg/s
-                                     # the tuning drives' MAE yaw went 0.236 -> 0.289 (11) and 0.257
-                                     # -> 0.231 deg (12), network D+
+    scale_prior_sigma: float = 0.02  # prior on that scale around 1
+    estimate_yaw_bias: bool = False  # estimate the odometry's yaw-rate bias (rad/s) online
     yaw_bias_prior_sigma: float = float(np.radians(0.1))   # prior on it around 0, rad/s
-    missing_odometry_sigma: tuple[float, ...] = (0.05, 0.05, 0.3, 5.0, 2.0, 0.5)
+    missing_odometry_sigma: tuple[float, ...] = (0.05, 0.05, 0.3, 5.0, 2.0, 0.5)   # a step without odometry
     ground_sigma: tuple[float, float, float] | None = (np.radians(0.6), np.radians(0.6), 0.05)
-                                     # road-surface factor (beyond the paper): [pitch rad, roll rad,
-                                     # height m] of the body relative to the road plane of the map
-                                     # borders within ground_radius; None = off. The simulator's body
-                                     # pitch/roll on the suspension has 0.4° std (drive 11); 5 cm
-                                     # allows for heave and map survey error
+                                     # road-surface factor: [pitch rad, roll rad, height m] of the
+                                     # body relative to the road plane of the map borders within
+                                     # ground_radius; None = off
     ground_radius: float = 12.0      # m
 
     def __post_init__(self) -> None:
@@ -434,7 +401,7 @@ def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception:
                           stages: tuple[tuple[float, float], ...] = ((60.0, 8.0), (0.0, 4.0)),
                           prior_sigma: np.ndarray | None = None,
                           ground: bool = False) -> tuple[np.ndarray, float, int]:
-    """Relocalize one image with lane borders only (PAPER Table I): no odometry, no lights.
+    """Relocalize one image with lane borders only (the paper's Table I): no odometry, no lights.
 
     Coarse to fine: each stage ``(cap px, sigma px)`` (0 = the config's) builds the cost map
     with that cap and optimises from the previous stage's pose; a wide cap first widens the

@@ -1,4 +1,4 @@
-"""Differentiable lane-border cost maps: the uncertainty map "D+" (PAPER §3) and the arg-max
+"""Differentiable lane-border cost maps: the uncertainty map "D+" (Petek et al. 2022, §3) and the arg-max
 baseline "D", bicubic with analytic gradients. Pure numpy + OpenCV."""
 
 from .bicubic import keys_weights, pad_to_constant, sample_bicubic

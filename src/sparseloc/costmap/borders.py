@@ -66,7 +66,7 @@ def ridges(u: np.ndarray, width: int) -> np.ndarray:
 
 def uncertainty_borders(u: np.ndarray, lane_prob: np.ndarray,
                         lane_prob_min: float, ridge_width: int = 0) -> tuple[np.ndarray, float]:
-    """D+ border image: Otsu-high uncertainty on lane pixels (PAPER §3, step 1).
+    """D+ border image: Otsu-high uncertainty on lane pixels (the paper (§3), step 1).
 
     Args:
         u: (H,W) float32 uncertainty K/S.

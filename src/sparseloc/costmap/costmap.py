@@ -1,4 +1,4 @@
-"""Differentiable lane-border cost maps from one frame's perception (PAPER §3).
+"""Differentiable lane-border cost maps from one frame's perception (Petek et al. 2022, §3).
 
 ``D+`` (:func:`costmap_dplus`, the paper's C_unc):
 
@@ -53,7 +53,7 @@ from functools import cached_property
 import cv2
 import numpy as np
 
-from ..perception.output import NUM_CLASSES, PerceptionOutput
+from ..observation import NUM_CLASSES, PerceptionOutput
 from .bicubic import pad_to_constant, pad_width, sample_bicubic
 from .borders import argmax_labels, label_borders, uncertainty_borders
 

@@ -95,7 +95,7 @@ def png_size(data: bytes) -> tuple[int, int] | None:
     return (w, h)
 
 
-def _decode(path: Path, flags: int) -> np.ndarray:
+def decode_image(path: Path, flags: int) -> np.ndarray:
     """Decode an image file; InputError naming it when it is missing, truncated or corrupt."""
     try:
         data = path.read_bytes()
@@ -268,7 +268,7 @@ class Bdd100kSet:
 
     def load_image(self, i: int) -> np.ndarray:
         """(H,W,3) uint8 RGB image of sample ``i``."""
-        img = _decode(self.samples[i].image_path, cv2.IMREAD_COLOR)
+        img = decode_image(self.samples[i].image_path, cv2.IMREAD_COLOR)
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
     def load_drivable(self, i: int) -> np.ndarray:
@@ -282,7 +282,7 @@ class Bdd100kSet:
         if s.drivable_path is None:
             raise InputError(self.drivable_dir / f"{s.name}.png", "no drivable mask for this image")
         path = s.drivable_path
-        m = _decode(path, cv2.IMREAD_UNCHANGED)
+        m = decode_image(path, cv2.IMREAD_UNCHANGED)
         if m.ndim == 3 and m.shape[2] >= 3 and np.array_equal(m[..., 0], m[..., 1]) \
                 and np.array_equal(m[..., 0], m[..., 2]):
             m = np.ascontiguousarray(m[..., 0])

@@ -26,7 +26,8 @@ from .jsonfile import read_json
 from ..geometry import PinholeCamera
 from ..maps import GeoOrigin
 from ..geometry import pose_matrix
-from .odometry import ODOMETRY_FILENAME, read_odometry
+from .motion import model_from_header
+from .odometry import ODOMETRY_FILENAME, read_odometry_and_model
 from .sequence import Sequence
 
 #: Every table of the format, in the order the SDK loads them.
@@ -306,7 +307,7 @@ def read_lyft_sequence(root: str | Path, json_path: str | Path | None = None, *,
     Returns:
         Sequence with N frames: timestamps (N,) s, absolute image paths, the one camera,
         ``T_world_vehicle`` (N,4,4) from the ego poses, scene (N,), odometry from
-        ``root/odometry.txt`` when present, map origin from the log, map path from the log's
+        ``root/odometry.txt`` when present (with the noise model its header states), map origin from the log, map path from the log's
         ``map_file`` or ``root/map.osm`` when that file exists.
 
     Raises:
@@ -348,6 +349,7 @@ def read_lyft_sequence(root: str | Path, json_path: str | Path | None = None, *,
                                f"{shown}" + (", ..." if len(missing) > _MAX_LISTED else ""))
 
     odom_path = root / ODOMETRY_FILENAME
+    odometry, model = read_odometry_and_model(odom_path) if odom_path.is_file() else (None, None)
     map_origin, map_path = _log_extras(root, tables, tables_dir, scene_tokens)
     return Sequence(
         root=root,
@@ -356,7 +358,8 @@ def read_lyft_sequence(root: str | Path, json_path: str | Path | None = None, *,
         camera=camera,
         T_world_vehicle=pose_matrix(np.array(translations), np.array(rotations)),
         scene=np.array([scene_index[f.scene_token] for f in frames], dtype=np.int64),
-        odometry=read_odometry(odom_path) if odom_path.is_file() else None,
+        odometry=odometry,
+        odometry_model=model_from_header(model),
         map_path=map_path,
         map_origin=map_origin,
     )

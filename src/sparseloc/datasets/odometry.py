@@ -180,3 +180,8 @@ def read_odometry(path: str | Path) -> Odometry:
 def read_odometry_model(path: str | Path) -> dict | None:
     """The noise-model parameters of the ``# model:`` header of an odometry file, or None."""
     return _parse(Path(path))[1]
+
+
+def read_odometry_and_model(path: str | Path) -> tuple[Odometry, dict | None]:
+    """:func:`read_odometry` and :func:`read_odometry_model` in one pass over the file."""
+    return _parse(Path(path))

@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 from pathlib import Path
 
 import numpy as np
 
 from ..geometry import PinholeCamera
 from ..maps import GeoOrigin
+
+if TYPE_CHECKING:   # the model lives with the emulation, which reads Sequence
+    from .motion import OdometryModel
 
 
 @dataclass(frozen=True)
@@ -44,6 +48,8 @@ class Sequence:
         T_world_vehicle: (N,4,4) ground-truth poses (the ego poses of the format), or None.
         scene: (N,) index of the scene each frame came from (scenes are stitched by time).
         odometry: measured relative motion, or None when the dataset has none.
+        odometry_model: the noise model the odometry file states (``# model:`` header; the
+            simulator's), or None.
         map_path: the Lanelet2 map that goes with the drive, when the dataset names one.
         map_origin: geographic origin of the world frame of the poses, when known.
     """
@@ -55,6 +61,7 @@ class Sequence:
     T_world_vehicle: np.ndarray | None
     scene: np.ndarray
     odometry: Odometry | None = None
+    odometry_model: OdometryModel | None = None
     map_path: Path | None = None
     map_origin: GeoOrigin | None = None
 

@@ -1,4 +1,4 @@
-"""Evaluation: trajectories, error metrics, plots, the paper's experiments."""
+"""Evaluation: trajectories (TUM / KITTI files), pose-error metrics and their plots."""
 
 from .metrics import errors_along, trajectory_metrics
 from .trajectory import read_tum, write_kitti, write_tum

@@ -1,4 +1,4 @@
-"""Pose-error metrics in the convention of DESIGN.md (lon/lat/z/yaw/pitch/roll)."""
+"""Pose-error metrics: lon/lat/z/yaw/pitch/roll of T_gt⁻¹ · T_est in the ground-truth vehicle frame (README, Conventions)."""
 
 from __future__ import annotations
 

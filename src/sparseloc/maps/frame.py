@@ -30,12 +30,13 @@ class MapFrame:
     origin: GeoOrigin | None   # None: the extent centre, found when the map is read
     source: str
 
-    def describe(self) -> str:
-        return {"--origin": "the origin given with --origin",
-                "sequence": "the sequence's map_origin",
-                "map": "the map's own origin (geoReference)",
-                "extent": "the centre of the map's extent (neither --origin nor the sequence gives one)",
-                }[self.source]
+    def note(self, map_path) -> str | None:
+        """What to tell the user about this frame: a line for the extent-centre fallback (the
+        one that silently misplaces a drive written about another origin), else None."""
+        if self.source != "extent" or self.origin is None:
+            return None
+        return (f"note: {map_path}: no --origin and no map_origin in the sequence; reading the map about "
+                f"the centre of its extent (lat {self.origin.lat:.7f}, lon {self.origin.lon:.7f})")
 
 
 def geo_origin(values, source: str = "--origin") -> GeoOrigin:

@@ -214,13 +214,13 @@ def read_map(path: str | os.PathLike, origin: GeoOrigin | None = None,
                 subtype=_tag(a, "subtype"), attributes=_attrs(a, _RESERVED_LINE_TAGS)))
 
     rules: dict[int, TrafficLightRule] = {}
-    for re in lmap.regulatoryElementLayer:
-        if _tag(re.attributes, "subtype") != "traffic_light" or not hasattr(re, "trafficLights"):
+    for reg in lmap.regulatoryElementLayer:
+        if _tag(reg.attributes, "subtype") != "traffic_light" or not hasattr(reg, "trafficLights"):
             continue
-        light_ids = tuple(t.id for t in re.trafficLights if t.id in lights)
-        stop = re.stopLine
+        light_ids = tuple(t.id for t in reg.trafficLights if t.id in lights)
+        stop = reg.stopLine
         stop_id = stop.id if stop is not None and stop.id in lines else None
-        rules[re.id] = TrafficLightRule(id=re.id, lights=light_ids, stop_line=stop_id)
+        rules[reg.id] = TrafficLightRule(id=reg.id, lights=light_ids, stop_line=stop_id)
 
     lanelets: dict[int, Lanelet] = {}
     facing_hint: dict[int, np.ndarray] = {}

@@ -1,4 +1,4 @@
-"""Traffic-light map matching (PAPER §4): map lights ↔ detected boxes, kept until passed.
+"""Traffic-light map matching (Petek et al. 2022, §4): map lights ↔ detected boxes, kept until passed.
 
 Every map light the caller considers visible is reprojected with the current pose estimate; the
 cost of a (light, detection) pair is the pixel distance between the reprojected light centre and
@@ -78,7 +78,7 @@ from scipy.optimize import linear_sum_assignment
 from ..geometry import PinholeCamera
 from ..geometry.se3 import as_matrix
 from ..maps.model import TrafficLight
-from ..perception.output import Detections
+from ..observation import Detections
 
 _MAX_GATE_PX = 1e6   # gates are clipped here so the assignment's penalty stays finite
 

@@ -1,12 +1,11 @@
-"""Perception: the output type every stage reads (here), evidential losses (``losses``), calibration
-metrics (``calibration``) and the network. Submodules import torch; this package itself does not."""
+"""Perception: the evidential multi-task network (``model``), its losses, training, inference,
+calibration metrics and recalibration. What it returns for an image is
+:class:`sparseloc.observation.PerceptionOutput`, on the ground floor, so that the stages that read
+it do not depend on this package. Submodules import torch; this package itself does not."""
 
 from pathlib import Path
-
-from .output import ALTERNATIVE, BACKGROUND, DIRECT, NUM_CLASSES, Detections, PerceptionOutput
 
 #: The checkpoint that ships with the package (``sparseloc calibration`` uses it by default).
 DEFAULT_CHECKPOINT = Path(__file__).parent / "weights" / "cpu.pt"
 
-__all__ = ["ALTERNATIVE", "BACKGROUND", "DEFAULT_CHECKPOINT", "DIRECT", "NUM_CLASSES", "Detections",
-           "PerceptionOutput"]
+__all__ = ["DEFAULT_CHECKPOINT"]

@@ -1,9 +1,9 @@
-"""Calibration and accuracy metrics of the perception network (PAPER §2), numpy only.
+"""Calibration and accuracy metrics of the perception network (Petek et al. 2022, §2), numpy only.
 
 All accumulators are streaming: ``update`` may be called once per image (or chunk) and the memory
 they hold is fixed by their bin counts, not by the number of images.
 
-- :class:`ECEAccumulator` — semantic Expected Calibration Error (Guo et al. 2017 / PAPER §2),
+- :class:`ECEAccumulator` — semantic Expected Calibration Error (Guo et al. 2017 / the paper (§2)),
   equal-width confidence bins on [0, 1]; bin j holds confidences in [j/J, (j+1)/J), the last bin
   also holds 1.0 (the same convention as ``netcal.metrics.ECE``).
 - :class:`ENCEAccumulator` — box Expected Normalized Calibration Error (Levi et al. 2019), bins by
@@ -267,7 +267,7 @@ class ENCEAccumulator:
 class SegmentationIoU:
     """Streaming confusion matrix (rows = ground truth, columns = prediction) and IoU.
 
-    Default classes follow :mod:`sparseloc.perception.output`: 0 direct, 1 alternative,
+    Default classes follow :mod:`sparseloc.observation`: 0 direct, 1 alternative,
     2 background; ``miou()`` averages the two drivable classes by default.
     """
 
@@ -385,3 +385,25 @@ def voc_ap(tp: np.ndarray, n_gt: int) -> float:
     mpre = np.maximum.accumulate(mpre[::-1])[::-1]
     step = np.nonzero(mrec[1:] != mrec[:-1])[0]
     return float(np.sum((mrec[step + 1] - mrec[step]) * mpre[step + 1]))
+
+
+MATCH_IOU = 0.5   # a detection matches a ground-truth box at this IoU (ENCE, AP50)
+
+
+def ence_matches(scores: np.ndarray, iou: np.ndarray, min_iou: float = MATCH_IOU) -> list[tuple[int, int]]:
+    """The (detection, ground truth) pairs whose boxes enter the ENCE: detections by descending
+    score (ties in order) take the not yet taken ground truth of highest IoU, if ≥ ``min_iou``.
+
+    Args:
+        scores: (N,) detection scores. iou: (N,M) IoU of detections with ground-truth boxes.
+    """
+    pairs: list[tuple[int, int]] = []
+    if iou.size == 0:
+        return pairs
+    used = np.zeros(iou.shape[1], dtype=bool)
+    for j in np.argsort(-np.asarray(scores), kind="stable"):
+        g = int(np.argmax(np.where(used, -1.0, iou[j])))
+        if iou[j, g] >= min_iou and not used[g]:
+            used[g] = True
+            pairs.append((int(j), g))
+    return pairs

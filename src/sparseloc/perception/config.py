@@ -236,3 +236,14 @@ def override(cfg: PerceptionConfig, values: Mapping[str, Any]) -> PerceptionConf
             raise KeyError(f"unknown perception section {sec!r}")
         top[sec] = dataclasses.replace(getattr(cfg, sec), **vals)
     return dataclasses.replace(cfg, **top)
+
+
+def config_from_dict(d: Mapping[str, Any]) -> PerceptionConfig:
+    """A :class:`PerceptionConfig` from its ``dataclasses.asdict`` form (lists back to tuples),
+    as a checkpoint stores it."""
+    kwargs: dict[str, Any] = {"name": str(d.get("name", "checkpoint"))}
+    for key, cls in _SECTIONS.items():
+        if key in d:
+            kwargs[key] = cls(**{k: _as_tuple(list(v) if isinstance(v, tuple) else v)
+                                 for k, v in dict(d[key]).items()})
+    return PerceptionConfig(**kwargs)

@@ -1,4 +1,4 @@
-"""Run a trained perception network on camera images (PAPER §1): :class:`Perception`.
+"""Run a trained perception network on camera images (Petek et al. 2022, §1): :class:`Perception`.
 
 Images of any size are resized to the preset's input size (bilinear, as in training); the
 outputs are mapped back to the camera image: Dirichlet probabilities and uncertainty resized
@@ -23,14 +23,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..datasets.bdd100k import _decode
+from ..datasets.bdd100k import decode_image
 from ..errors import InputError
-from .config import PerceptionConfig
+from .config import PerceptionConfig, config_from_dict
 from .data import resize_image, to_tensor
 from .model import EvidentialMultiTaskNet, semantic_maps
-from .output import Detections, PerceptionOutput
+from ..observation import Detections, PerceptionOutput
 from .recalibration import Recalibration
-from .train import CHECKPOINT_NAME, _load_checkpoint_dict, config_from_dict
+from .checkpoint import CHECKPOINT_NAME, load_checkpoint_dict
 
 
 class ImageError(InputError, ValueError):
@@ -72,7 +72,7 @@ class Perception:
             hint = (f"; did you mean {path / CHECKPOINT_NAME}?" if (path / CHECKPOINT_NAME).is_file()
                     else "")
             raise InputError(path, f"is a folder, not a checkpoint file{hint}")
-        return cls.from_state(_load_checkpoint_dict(path, map_location="cpu"), path, device, batch_size)
+        return cls.from_state(load_checkpoint_dict(path, map_location="cpu"), path, device, batch_size)
 
     @classmethod
     def from_state(cls, state: dict, path: str | Path, device: str | torch.device = "cpu",
@@ -129,7 +129,7 @@ class Perception:
         """Entry ``i`` of a list of ``n`` → ((H,W,3) uint8 RGB, what to name it in errors)."""
         if isinstance(item, (str, Path)):
             try:
-                img = _decode(Path(item), cv2.IMREAD_COLOR)
+                img = decode_image(Path(item), cv2.IMREAD_COLOR)
             except InputError as e:   # the file names it; its place matters in a longer list
                 raise ImageError(e.source, e.problem + (f" (image {i})" if n > 1 else "")) from None
             return cv2.cvtColor(img, cv2.COLOR_BGR2RGB), item

@@ -1,4 +1,4 @@
-"""Evidential losses of the perception network (PAPER §1), in torch.
+"""Evidential losses of the perception network (Petek et al. 2022, §1), in torch.
 
 Semantic head — evidential classification (Sensoy et al. 2018). The head outputs evidence
 e ≥ 0 per class; Dirichlet α = e + 1, strength S = Σ_j α_j, expected probability p = α / S.
@@ -183,7 +183,7 @@ def evidential_regression_loss(
     lambda_det: float = 0.04,
     reduction: str = "mean",
 ) -> Tensor:
-    """L = NLL + λ_det · L_R, averaged over all elements (PAPER §1: λ_det = 0.04).
+    """L = NLL + λ_det · L_R, averaged over all elements (the paper (§1): λ_det = 0.04).
 
     Args:
         y, gamma, nu, alpha, beta: broadcastable (…) tensors, e.g. (N,4) box coordinates.

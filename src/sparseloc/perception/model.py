@@ -1,5 +1,5 @@
 """The evidential multi-task network: EfficientNet + FPN, a drivable-area head and a Faster R-CNN
-traffic-light head with NIG box regression (PAPER.md §1).
+traffic-light head with NIG box regression (Petek et al. 2022, §1).
 
 Input handling: no ``GeneralizedRCNNTransform``. Images come as a (B,3,H,W) float batch in [0, 1]
 at exactly the preset's input size (resize in the data pipeline, boxes with it); the network
@@ -36,7 +36,7 @@ from torchvision.ops import MultiScaleRoIAlign
 from .backbone import LEVEL_NAMES, BackboneWithFPN
 from .config import PerceptionConfig
 from .heads import EvidentialRoIHeads, NIGBoxPredictor, SemanticHead
-from .output import Detections, PerceptionOutput
+from ..observation import Detections, PerceptionOutput
 from .recalibration import Recalibration
 
 #: ``semantic_loss(output (B,K,H,W), target (B,H,W) long) -> scalar``

@@ -40,7 +40,8 @@ from typing import Iterable
 import numpy as np
 import torch
 
-from .calibration import ECEAccumulator, ENCEAccumulator, box_iou
+from .calibration import ECEAccumulator, ENCEAccumulator, box_iou, ence_matches
+from .data import IGNORE_INDEX
 
 #: search grids: log10 of the evidence scale and the exponent b of the variance map (its scale
 #: a has a closed form for each b)
@@ -278,9 +279,6 @@ def collect(model: torch.nn.Module, batches: Iterable, device: torch.device | st
         model: an :class:`~sparseloc.perception.model.EvidentialMultiTaskNet` (evidential mode).
         batches: ``(images (B,3,H,W), targets)`` as :func:`~sparseloc.perception.data.collate` gives.
     """
-    from .data import IGNORE_INDEX
-    from .validation import ence_matches
-
     rng = np.random.default_rng(seed)
     device = torch.device(device)
     was_training = model.training
@@ -339,46 +337,3 @@ def fit(samples: CalibrationSamples, bins: int = 15) -> tuple[Recalibration, dic
         "ence_after": ence_after,
     }
     return Recalibration(c, a, b, d), summary
-
-
-def recalibrate_checkpoint(checkpoint, data_dir, split: str = "val", out=None, *,
-                           max_images: int | None = None, pixels_per_image: int = 4096,
-                           bins: int = 15, seed: int = 0, device: str | None = None,
-                           progress: bool = False) -> tuple[Recalibration, dict]:
-    """Fit the recalibration of ``checkpoint`` on ``split`` of a BDD100K-layout folder and write
-    the checkpoint again (to ``out``, default: in place) with it under ``"recalibration"``.
-
-    Returns (the maps, a summary: the maps, ECE/ENCE on the split before/after, counts).
-    Raises:
-        InputError: bad checkpoint, data folder or split; a softmax (non-evidential) network.
-    """
-    from pathlib import Path
-
-    from torch.utils.data import DataLoader
-    from tqdm import tqdm
-
-    from ..errors import InputError
-    from .data import BddPerceptionDataset, collate
-    from .inference import Perception
-    from .train import _atomic_save, _load_checkpoint_dict
-
-    if not Path(data_dir).is_dir():
-        raise InputError(data_dir, "data folder not found")
-    state = _load_checkpoint_dict(checkpoint)
-    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-    net = Perception.from_state(state, checkpoint, device=device)
-    if net.cfg.semantic.mode != "evidential":
-        raise InputError(checkpoint, "is a softmax network; only the evidential one is recalibrated")
-    dataset = BddPerceptionDataset(data_dir, split, net.input_hw, augment=False, max_images=max_images)
-    if len(dataset) == 0:
-        raise InputError(dataset.set.image_dir, f"split {split!r} has no usable images (with drivable masks)")
-    loader = DataLoader(dataset, batch_size=net.batch_size, shuffle=False, collate_fn=collate)
-    batches = tqdm(loader, desc=f"recalibration on {split}", unit="batch", disable=not progress)
-    samples = collect(net.model, batches, net.device, pixels_per_image=pixels_per_image, seed=seed)
-    rc, summary = fit(samples, bins)
-    state["recalibration"] = rc.to_dict()
-    state["recalibration_fit"] = {**summary, "data": str(data_dir), "split": split, "images": len(dataset)}
-    dst = Path(out) if out is not None else Path(checkpoint)
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_save(state, dst)
-    return rc, {**rc.to_dict(), **state["recalibration_fit"], "checkpoint": str(dst)}

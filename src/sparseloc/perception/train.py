@@ -1,4 +1,4 @@
-"""Training of the evidential multi-task network on a BDD100K-layout folder (PAPER §1–§2).
+"""Training of the evidential multi-task network on a BDD100K-layout folder (Petek et al. 2022, §1–§2).
 
 Loss: ``L = L_sem + 15 · L_det`` with ``L_det`` = RPN objectness + RPN box + RoI classification +
 NIG box loss (all from :class:`EvidentialMultiTaskNet`), and ``L_sem`` the evidential
@@ -62,9 +62,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
-import os
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -77,15 +75,16 @@ from torch.utils.data import DataLoader, Subset
 from torch.utils.data.distributed import DistributedSampler
 
 from ..errors import InputError
-from .config import PerceptionConfig, load_config, read_preset
+from .checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_NAME, atomic_save, config_to_dict, load_checkpoint_dict
+from .config import PerceptionConfig, config_from_dict, load_config
 from .data import DETECTION_CLASSES, IGNORE_INDEX, SEMANTIC_CLASSES, BddPerceptionDataset, collate
 from .losses import evidential_classification_loss, kl_annealing
+from .distributed import DistributedContext, barrier, setup_device
 from .model import EvidentialMultiTaskNet
+from .train_config import TrainConfig, learning_rate, load_train_config, train_config_from
 from .recalibration import collect, fit
 from .validation import ValidationAccumulator, accumulate, validate
 
-CHECKPOINT_FORMAT = "sparseloc.perception/1"
-CHECKPOINT_NAME = "checkpoint.pt"
 METRICS_NAME = "metrics.csv"
 DET_LOSS_KEYS = ("loss_objectness", "loss_rpn_box_reg", "loss_classifier", "loss_box_nig")
 LOSS_KEYS = ("loss", "loss_semantic", *DET_LOSS_KEYS)
@@ -98,91 +97,10 @@ METRIC_COLUMNS = (
 VAL_BINS = 15
 
 
-@dataclass(frozen=True)
-class TrainConfig:
-    """Optimisation settings (preset ``[train]`` table)."""
-
-    epochs: int = 10
-    batch_size: int = 4
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-    det_weight: float = 15.0  # λ of L = L_sem + λ · L_det (PAPER §1)
-    grad_clip: float = 10.0   # max gradient norm; 0 = off
-    num_workers: int = 0
-    val_batch_size: int = 4
-    warmup_iters: int = 200   # linear learning-rate warm-up from lr/100 (optimizer steps)
-    schedule: str = "cosine"  # "cosine" (decay to 0 at the last epoch) or "constant"
-
-
-def load_train_config(preset: str | Path) -> TrainConfig:
-    """The ``[train]`` table of a preset (name or TOML path); defaults when it has none."""
-    path, data = read_preset(preset)
-    return train_config_from(data.get("train", {}), path)
-
-
-def train_config_from(values: Mapping[str, Any] | TrainConfig | None, source=None) -> TrainConfig:
-    if values is None:
-        return TrainConfig()
-    if isinstance(values, TrainConfig):
-        return values
-    if not isinstance(values, Mapping):
-        raise InputError(source, "[train] must be a table")
-    known = {f.name for f in dataclasses.fields(TrainConfig)}
-    unknown = set(values) - known
-    if unknown:
-        raise InputError(source, f"unknown key(s) {sorted(unknown)} in [train] (known: {sorted(known)})")
-    tc = TrainConfig(**values)
-    if (tc.epochs < 1 or tc.batch_size < 1 or tc.lr <= 0 or tc.weight_decay < 0 or tc.val_batch_size < 1
-            or tc.warmup_iters < 0 or tc.schedule not in ("cosine", "constant")):
-        raise InputError(source, f"bad [train] values: {tc}")
-    return tc
-
-
-def learning_rate(tc: TrainConfig, iteration: int, total_iterations: int) -> float:
-    """Learning rate of optimizer step ``iteration`` (0-based) of ``total_iterations``.
-
-    Linear warm-up from ``lr/100`` over ``warmup_iters`` steps, then constant or a half cosine
-    down to 0 at ``total_iterations``. A pure function of the step, so ``--resume`` continues the
-    same curve.
-    """
-    if tc.warmup_iters > 0 and iteration < tc.warmup_iters:
-        return tc.lr * (0.01 + 0.99 * iteration / tc.warmup_iters)
-    if tc.schedule == "constant":
-        return tc.lr
-    span = max(total_iterations - tc.warmup_iters, 1)
-    t = min(max(iteration - tc.warmup_iters, 0) / span, 1.0)
-    return tc.lr * 0.5 * (1.0 + math.cos(math.pi * t))
-
-
-# --------------------------------------------------------------------------- config <-> dict
-
-
-def config_to_dict(cfg: PerceptionConfig) -> dict:
-    return dataclasses.asdict(cfg)
-
-
-def config_from_dict(d: Mapping[str, Any]) -> PerceptionConfig:
-    """Inverse of :func:`config_to_dict` (lists back to tuples)."""
-    from .config import _SECTIONS, _as_tuple
-
-    kwargs: dict[str, Any] = {"name": str(d.get("name", "checkpoint"))}
-    for key, cls in _SECTIONS.items():
-        if key in d:
-            kwargs[key] = cls(**{k: _as_tuple(list(v) if isinstance(v, tuple) else v)
-                                 for k, v in dict(d[key]).items()})
-    return PerceptionConfig(**kwargs)
-
-
 # --------------------------------------------------------------------------- helpers
 
 
-def _atomic_save(obj: Any, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def _seed_for(seed: int, epoch: int) -> int:
+def epoch_seed(seed: int, epoch: int) -> int:
     return (int(seed) * 1_000_003 + int(epoch) * 7919) % (2**63 - 1)
 
 
@@ -244,83 +162,6 @@ def _summary_writer(out_dir: Path):
         return SummaryWriter(str(out_dir / "tb"))
     except Exception:
         return None
-
-
-# --------------------------------------------------------------------------- distributed
-
-
-@dataclass(frozen=True)
-class DistributedContext:
-    """Where this process stands in a ``torchrun`` launch; world size 1 = a single process.
-
-    ``owns_group``: this run initialised the process group (and destroys it at the end).
-    """
-
-    rank: int = 0
-    local_rank: int = 0
-    world_size: int = 1
-    owns_group: bool = False
-
-    @property
-    def enabled(self) -> bool:
-        return self.world_size > 1
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-
-def _env_int(name: str, default: int) -> int:
-    value = os.environ.get(name, "")
-    if value == "":
-        return default
-    try:
-        return int(value)
-    except ValueError:
-        raise InputError(None, f"environment variable {name}={value!r} is not an integer") from None
-
-
-def distributed_env() -> tuple[int, int, int]:
-    """(rank, local rank, world size) from ``RANK`` / ``LOCAL_RANK`` / ``WORLD_SIZE`` (set by
-    ``torchrun``); (0, 0, 1) without them."""
-    return _env_int("RANK", 0), _env_int("LOCAL_RANK", 0), _env_int("WORLD_SIZE", 1)
-
-
-def _setup_device(device: str | torch.device | None) -> tuple[torch.device, DistributedContext]:
-    """The training device, and the process group when ``WORLD_SIZE`` > 1 (NCCL on CUDA with
-    device ``cuda:LOCAL_RANK``, gloo on CPU). An already initialised group is used as it is."""
-    rank, local_rank, world = distributed_env()
-    if world <= 1 and not (dist.is_available() and dist.is_initialized()):
-        dev = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
-        return dev, DistributedContext()
-    if not dist.is_available():
-        raise InputError(None, f"WORLD_SIZE={world} but this torch build has no torch.distributed")
-    if device is None:
-        dev = torch.device("cuda", local_rank) if torch.cuda.is_available() else torch.device("cpu")
-    else:
-        dev = torch.device(device)
-        if dev.type == "cuda" and dev.index is None:
-            dev = torch.device("cuda", local_rank)
-    if dev.type == "cuda":
-        torch.cuda.set_device(dev)
-    owns = False
-    if not dist.is_initialized():
-        if dev.type == "cuda":
-            dist.init_process_group("nccl", device_id=dev)
-        else:
-            dist.init_process_group("gloo")
-        owns = True
-    ctx = DistributedContext(dist.get_rank(), local_rank, dist.get_world_size(), owns)
-    return dev, ctx
-
-
-def _barrier(ctx: DistributedContext, device: torch.device) -> None:
-    if not ctx.enabled:
-        return
-    if device.type == "cuda":
-        dist.barrier(device_ids=[device.index])
-    else:
-        dist.barrier()
 
 
 def task_gradient_norms(model: EvidentialMultiTaskNet, images, targets, lambda_kl: float,
@@ -432,7 +273,7 @@ def train(
 
     state = None
     if resume:
-        state = _load_checkpoint_dict(ckpt_path, map_location="cpu")
+        state = load_checkpoint_dict(ckpt_path, map_location="cpu")
         cfg = config_from_dict(state["config"])
         tc = train_config_from(state.get("train")) if train_config is None else train_config_from(train_config)
         seed = int(state.get("seed", seed))
@@ -458,7 +299,7 @@ def train(
         if len(val_set) == 0:
             val_set = None
 
-    device, ctx = _setup_device(device)
+    device, ctx = setup_device(device)
     writer = None
     try:
         if ctx.is_main:
@@ -503,14 +344,14 @@ def train(
 
         for epoch in range(start_epoch, total_epochs):
             t0 = time.time()
-            torch.manual_seed(_seed_for(seed, epoch) + ctx.rank)
+            torch.manual_seed(epoch_seed(seed, epoch) + ctx.rank)
             train_set.set_epoch(epoch)
             if sampler is not None:
-                sampler.set_epoch(_seed_for(seed, epoch))
+                sampler.set_epoch(epoch_seed(seed, epoch))
                 loader = DataLoader(train_set, batch_size=tc.batch_size, sampler=sampler,
                                     collate_fn=collate, num_workers=tc.num_workers, drop_last=False)
             else:
-                gen = torch.Generator().manual_seed(_seed_for(seed, epoch))
+                gen = torch.Generator().manual_seed(epoch_seed(seed, epoch))
                 loader = DataLoader(train_set, batch_size=tc.batch_size, shuffle=True, generator=gen,
                                     collate_fn=collate, num_workers=tc.num_workers, drop_last=False)
             step.train()
@@ -578,7 +419,7 @@ def train(
                     "detection_classes": list(DETECTION_CLASSES),
                     "seed": int(seed),
                 }
-                _atomic_save(state, ckpt_path)
+                atomic_save(state, ckpt_path)
                 _append_metrics(metrics_path, row)
                 if writer is not None:
                     for k, v in row.items():
@@ -601,13 +442,13 @@ def train(
             model.recalibration = rc
             state["recalibration"] = rc.to_dict()
             state["recalibration_fit"] = {**fit_summary, "split": "val", "images": len(val_set)}
-            _atomic_save(state, ckpt_path)
+            atomic_save(state, ckpt_path)
             if progress:
                 tqdm.write(f"recalibrated on val: evidence x {rc.evidence_scale:.3g} (ECE "
                            f"{fit_summary['ece_before']:.3f} -> {fit_summary['ece_after']:.3f}), variance "
                            f"{rc.describe_variance_maps()} (ENCE "
                            f"{fit_summary['ence_before']:.3f} -> {fit_summary['ence_after']:.3f})")
-        _barrier(ctx, device)  # every process returns once the last checkpoint is written
+        barrier(ctx, device)  # every process returns once the last checkpoint is written
     finally:
         if writer is not None:
             writer.close()
@@ -616,20 +457,3 @@ def train(
     return {"epoch": int(last_metrics.get("epoch", start_epoch)),
             "iteration": iteration, "checkpoint": ckpt_path, "metrics": last_metrics,
             "history": history, "rank": ctx.rank, "world_size": ctx.world_size}
-
-
-def _load_checkpoint_dict(path: str | Path, map_location: Any = "cpu") -> dict:
-    """Read and check a sparseloc checkpoint; InputError naming the file otherwise."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "checkpoint not found")
-    try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:  # unpickling / zip / OS errors
-        raise InputError(path, f"not a readable torch checkpoint ({type(e).__name__})") from None
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise InputError(path, "not a sparseloc perception checkpoint")
-    for key in ("model", "config", "epoch", "iteration"):
-        if key not in state:
-            raise InputError(path, f"sparseloc checkpoint without {key!r}")
-    return state

@@ -1,4 +1,4 @@
-"""The softmax twin of a trained network (PAPER §1's comparison): the same backbone, FPN and
+"""The softmax twin of a trained network (the paper (§1)'s comparison): the same backbone, FPN and
 detector, with the semantic head re-initialised and trained by cross-entropy on the same data
 while everything else stays frozen. Only the head's output layer differs in kind (softmax logits
 instead of ReLU evidence), so the two networks' probabilities and borders compare the
@@ -20,7 +20,8 @@ from torch.utils.data import DataLoader
 from ..errors import InputError
 from .data import IGNORE_INDEX, BddPerceptionDataset, collate
 from .model import EvidentialMultiTaskNet
-from .train import _atomic_save, _load_checkpoint_dict, config_from_dict, config_to_dict
+from .checkpoint import atomic_save, config_to_dict, load_checkpoint_dict
+from .config import config_from_dict
 
 
 def _reset(module: torch.nn.Module) -> None:
@@ -45,7 +46,7 @@ def train_softmax_twin(checkpoint: str | Path, data_dir: str | Path, out: str | 
     """
     from tqdm import tqdm
 
-    state = _load_checkpoint_dict(checkpoint)
+    state = load_checkpoint_dict(checkpoint)
     cfg = config_from_dict(state["config"])
     if cfg.semantic.mode != "evidential":
         raise InputError(checkpoint, "is already a softmax network")
@@ -100,27 +101,11 @@ def train_softmax_twin(checkpoint: str | Path, data_dir: str | Path, out: str | 
                   "twin_of": str(Path(checkpoint).name), "twin_iterations": int(iterations)}
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_save(twin_state, out)
+    atomic_save(twin_state, out)
     return {"checkpoint": out, "iterations": iterations, "loss": float(np.mean(losses[-50:]))}
 
 
 
 
 
-def export_checkpoint(src: str | Path, dst: str | Path, half: bool = True) -> dict[str, Any]:
-    """A checkpoint to ship: weights only (no optimizer state), float16 when ``half``.
-
-    Loading casts the weights back to float32, so predictions differ from the source's only by
-    float16 rounding of the weights. Returns ``{"checkpoint", "bytes"}``.
-    """
-    state = _load_checkpoint_dict(src)
-    sd = state["model"]
-    if half:
-        sd = {k: (v.half() if v.is_floating_point() else v) for k, v in sd.items()}
-    slim = {k: v for k, v in state.items() if k != "optimizer"}
-    slim["model"] = sd
-    dst = Path(dst)
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_save(slim, dst)
-    return {"checkpoint": dst, "bytes": dst.stat().st_size}
-__all__ = ["export_checkpoint", "train_softmax_twin"]
+__all__ = ["train_softmax_twin"]

@@ -1,4 +1,4 @@
-"""Validation metrics of the perception network (PAPER §2), streamed over a split.
+"""Validation metrics of the perception network (Petek et al. 2022, §2), streamed over a split.
 
 One pass over the images fills :class:`ValidationAccumulator`; :meth:`~ValidationAccumulator.result`
 turns it into a :class:`ValidationResult`. Training validation (``train.py``) and
@@ -32,18 +32,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from typing import Any, Iterable
-from pathlib import Path
 
 import numpy as np
 import torch
 
-from .calibration import ECEAccumulator, ENCEAccumulator, SegmentationIoU, box_iou, voc_ap
+from .calibration import MATCH_IOU, ECEAccumulator, ENCEAccumulator, SegmentationIoU, box_iou, ence_matches, voc_ap
 from .data import IGNORE_INDEX
 from .model import to_perception_output
-from .output import ALTERNATIVE, DIRECT, NUM_CLASSES, PerceptionOutput
+from ..observation import ALTERNATIVE, DIRECT, NUM_CLASSES, PerceptionOutput
 
 #: IoU a detection needs with a ground-truth box to count (AP50, and to enter the ENCE).
-MATCH_IOU = 0.5
 
 
 @dataclass(frozen=True)
@@ -163,25 +161,6 @@ def _num(x: float) -> float | None:
 
 def _nums(a: np.ndarray) -> list[float | None]:
     return [_num(v) for v in np.asarray(a, dtype=np.float64).reshape(-1)]
-
-
-def ence_matches(scores: np.ndarray, iou: np.ndarray, min_iou: float = MATCH_IOU) -> list[tuple[int, int]]:
-    """The (detection, ground truth) pairs whose boxes enter the ENCE: detections by descending
-    score (ties in order) take the not yet taken ground truth of highest IoU, if ≥ ``min_iou``.
-
-    Args:
-        scores: (N,) detection scores. iou: (N,M) IoU of detections with ground-truth boxes.
-    """
-    pairs: list[tuple[int, int]] = []
-    if iou.size == 0:
-        return pairs
-    used = np.zeros(iou.shape[1], dtype=bool)
-    for j in np.argsort(-np.asarray(scores), kind="stable"):
-        g = int(np.argmax(np.where(used, -1.0, iou[j])))
-        if iou[j, g] >= min_iou and not used[g]:
-            used[g] = True
-            pairs.append((int(j), g))
-    return pairs
 
 
 @dataclass
@@ -340,38 +319,3 @@ def validate(model: torch.nn.Module, batches: Iterable, device: torch.device | s
              n_bins: int = 15) -> ValidationResult:
     """:func:`accumulate` over ``batches``, then the metrics."""
     return accumulate(model, batches, device, n_bins=n_bins).result()
-
-
-def calibrate(checkpoint: str | Path, data_dir: str | Path, split: str = "val", *, bins: int = 15,
-              max_images: int | None = None, plot: str | Path | None = None,
-              device: str | None = None) -> tuple[ValidationResult, dict[str, Any]]:
-    """A checkpoint over one split of a BDD100K-layout folder (``sparseloc calibration``).
-
-    Returns the :class:`ValidationResult` and its JSON summary (``to_dict`` plus ``checkpoint``,
-    ``epoch``, ``data``, ``split``); writes the calibration plot to ``plot`` when given.
-    Raises:
-        InputError: missing data folder or split, bad checkpoint.
-    """
-    from torch.utils.data import DataLoader
-
-    from ..errors import InputError
-    from .data import BddPerceptionDataset, collate
-    from .inference import Perception
-
-    if not Path(data_dir).is_dir():
-        raise InputError(data_dir, "data folder not found")
-    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-    net = Perception.from_checkpoint(checkpoint, device=device)
-    dataset = BddPerceptionDataset(data_dir, split, net.input_hw, augment=False, max_images=max_images)
-    if len(dataset) == 0:
-        raise InputError(dataset.set.image_dir, f"split {split!r} has no usable images (with drivable masks)")
-    loader = DataLoader(dataset, batch_size=net.batch_size, shuffle=False, collate_fn=collate)
-    res = validate(net.model, loader, net.device, n_bins=bins)
-    summary = {**res.to_dict(), "checkpoint": str(checkpoint), "epoch": net.epoch,
-               "data": str(data_dir), "split": split}
-    if plot:
-        from ..evaluation.calibration_plot import plot_calibration
-
-        plot_calibration(plot, res.reliability, res.box_calibration, res.ece, res.ence,
-                         title=f"{Path(str(checkpoint)).name} on {split} ({res.images} images)")
-    return res, summary

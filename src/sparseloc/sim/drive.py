@@ -79,7 +79,7 @@ def _heading(P: np.ndarray) -> np.ndarray:
     return np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
 
 
-def _is_street(graph: LaneGraph, lid: int) -> bool:
+def is_street(graph: LaneGraph, lid: int) -> bool:
     ll = graph.map.lanelets[lid]
     return graph.map.lines[ll.left].visible or graph.map.lines[ll.right].visible
 
@@ -87,7 +87,7 @@ def _is_street(graph: LaneGraph, lid: int) -> bool:
 def plan_route(graph: LaneGraph, length_m: float, rng: np.random.Generator,
                cfg: DriveConfig) -> tuple[np.ndarray, np.ndarray, list[int]]:
     """Random route of at least ``length_m``: (P,3) points, (P,) lanelet per point, lanelet ids."""
-    starts = [i for i in graph.lanelet_ids if _is_street(graph, i)] or graph.lanelet_ids
+    starts = [i for i in graph.lanelet_ids if is_street(graph, i)] or graph.lanelet_ids
     if not starts:
         raise ValueError("the map has no road lanelets to drive on")
     cur = int(rng.choice(starts))
@@ -101,7 +101,7 @@ def plan_route(graph: LaneGraph, length_m: float, rng: np.random.Generator,
         c = graph.centerline(cur)
         seg_len = float(np.linalg.norm(np.diff(c[:, :2], axis=0), axis=1).sum())
         nbrs = [n for n in (graph.neighbour(cur, "left"), graph.neighbour(cur, "right")) if n]
-        if nbrs and seg_len > 45 and _is_street(graph, cur) and rng.random() < cfg.lane_change_prob:
+        if nbrs and seg_len > 45 and is_street(graph, cur) and rng.random() < cfg.lane_change_prob:
             nb = int(rng.choice(nbrs))
             c2 = graph.centerline(nb)
             f = np.linspace(0, 1, max(len(c), 20))
@@ -145,7 +145,7 @@ def _choose_successor(graph: LaneGraph, cur: int, succ, rng, turn_prob: float) -
         # a connector's total heading change tells straight from turning
         cs = graph.centerline(s)
         nxt = graph.successors(s)
-        end = graph.centerline(nxt[0]) if (nxt and not _is_street(graph, s)) else cs
+        end = graph.centerline(nxt[0]) if (nxt and not is_street(graph, s)) else cs
         h1 = np.arctan2(*(end[min(3, len(end) - 1), :2] - end[0, :2])[::-1]) if len(end) > 1 else h0
         turns.append(abs((h1 - h0 + np.pi) % (2 * np.pi) - np.pi))
     turns = np.array(turns)

@@ -29,9 +29,8 @@ import numpy as np
 from ..datasets.bdd100k import jpeg_size
 from ..datasets.lyft import DEFAULT_JSON_DIR, DEFAULT_MAP_FILE, REQUIRED_TABLES, TABLE_NAMES
 from ..datasets.odometry import ODOMETRY_FILENAME, write_odometry
-from ..geometry import quaternion_from_rotation
 from ..datasets.sequence import Odometry
-from ..geometry import PinholeCamera
+from ..geometry import PinholeCamera, quaternion_from_rotation
 from ..maps import GeoOrigin
 
 CHANNEL = "CAM_FRONT"

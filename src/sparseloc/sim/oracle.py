@@ -17,12 +17,19 @@ epistemic share; a few false detections appear per hundred frames.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
 
-from ..perception.output import NUM_CLASSES, Detections, PerceptionOutput
+from ..datasets import Sequence
+from ..errors import InputError
+from ..maps import MapIndex
+from ..observation import NUM_CLASSES, Detections, PerceptionOutput
+
+GROUNDTRUTH = "groundtruth"   # the folder of a simulated drive with its labels (drivable/, lights.json)
 
 
 @dataclass(frozen=True)
@@ -158,3 +165,30 @@ def oracle_perception(drivable: np.ndarray, boxes: np.ndarray, occluded: np.ndar
     probs, u = oracle_semantics(drivable, rng, cfg, markings)
     h, w = u.shape
     return PerceptionOutput(probs, u, oracle_detections(boxes, occluded, (w, h), rng, cfg))
+
+
+class OraclePerception:
+    """Perception from the simulator's ground truth of a sequence (``DIR/groundtruth``): the
+    drivable labels and light boxes, plus the map's lane borders drawn with the true pose."""
+
+    def __init__(self, seq: Sequence, index: MapIndex, seed: int = 0):
+        self.root = Path(seq.root)
+        self.seq = seq
+        self.index = index
+        gt = self.root / GROUNDTRUTH
+        if not (gt / "lights.json").is_file() or not (gt / "drivable").is_dir():
+            raise InputError(gt, "no simulator ground truth here: --oracle needs a simulated drive "
+                                 "(sparseloc simulate drive); use --checkpoint for real data")
+        self.lights = json.loads((gt / "lights.json").read_text())
+        self.seed = seed
+
+    def __call__(self, k: int, image_path: Path) -> PerceptionOutput:
+        lab_path = self.root / GROUNDTRUTH / "drivable" / f"{k:06d}.png"
+        lab = cv2.imread(str(lab_path), cv2.IMREAD_UNCHANGED)
+        if lab is None:
+            raise InputError(lab_path, "missing or unreadable ground-truth label")
+        ls = self.lights[k]["lights"] if k < len(self.lights) else []
+        boxes = np.array([x["box"] for x in ls], dtype=float).reshape(-1, 4)
+        occ = np.array([x["occluded"] for x in ls], dtype=float)
+        marks = marking_mask(self.index, self.seq.camera, self.seq.T_world_vehicle[k], lab)
+        return oracle_perception(lab, boxes, occ, seed=int(self.seed * 1_000_003 + k), markings=marks)

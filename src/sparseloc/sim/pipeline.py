@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from ..datasets.motion import OdometryModel, emulate_odometry
 from ..errors import InputError
 from ..geometry import PinholeCamera, forward_camera_extrinsic
 from ..maps import MapIndex, read_lanelet2, write_lanelet2
@@ -26,13 +27,12 @@ from .city import CityConfig, generate_city
 from .dress import dress_map
 from .drive import DriveConfig, simulate_drive
 from .lanegraph import LaneGraph
-from .odometry import OdometryModel, emulate_odometry
+from .oracle import GROUNDTRUTH
 from .signals import SignalPlan
 from .traffic import Traffic
 from .world import World
 
 MANIFEST = "sparseloc_sim.json"
-GROUNDTRUTH = "groundtruth"
 
 
 @dataclass(frozen=True)
@@ -246,7 +246,7 @@ def simulate_perception_dataset(out: str | Path, *, images: int = 2000, seed: in
                            occluded=np.array([lb.occluded > 0.3 for lb in frame.lights], dtype=bool),
                            truncated=np.array([lb.truncated for lb in frame.lights], dtype=bool),
                            colors=[lb.color for lb in frame.lights],
-                           attributes=_bdd_attributes(look))
+                           attributes=bdd_attributes(look))
                 counts[split] += 1
                 bar.update(1)
         bar.close()
@@ -283,7 +283,7 @@ def sample_frames(drive, hd, camera: PinholeCamera, count: int, light_weight: fl
     return np.sort(rng.choice(n, size=min(count, n), replace=False, p=p))
 
 
-def _bdd_attributes(look) -> dict:
+def bdd_attributes(look) -> dict:
     """BDD100K frame attributes of a rendered look (``Appearance.name``: day, dusk, overcast)."""
     return {"weather": "overcast" if look.name == "overcast" else "clear",
             "timeofday": "dawn/dusk" if look.name == "dusk" else "daytime",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .drive import Drive, DriveConfig, _is_street, plan_route
+from .drive import Drive, DriveConfig, is_street, plan_route
 from .lanegraph import LaneGraph
 from .world import Box3d
 
@@ -57,7 +57,7 @@ class Traffic:
         k = np.arange(n)
         self.gap = 23.0 + 11.0 * np.sin(2 * np.pi * k / max(n / 7.0, 1.0) + rng.uniform(0, 6.3))
         self.lead_on = np.sin(2 * np.pi * k / max(n / 5.0, 1.0) + rng.uniform(0, 6.3)) > 0.0
-        self._street = {int(i): _is_street(graph, int(i)) for i in np.unique(drive.path_lanelet)}
+        self._street = {int(i): is_street(graph, int(i)) for i in np.unique(drive.path_lanelet)}
 
     def boxes(self, k: int) -> list[Box3d]:
         """Cars (as boxes) around the ego car in frame ``k``."""

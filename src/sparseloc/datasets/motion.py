@@ -1,4 +1,5 @@
-"""Wheel odometry emulated from ground-truth poses with the velocity motion model.
+"""Wheel odometry: its noise model, and odometry emulated from ground-truth poses with the
+velocity motion model (for a drive that comes without any, and for the simulator).
 
 Thrun, Burgard & Fox, *Probabilistic Robotics*, §5.3: between two frames the true planar motion
 is summarised as a translational velocity v, a rotational velocity ω and a final rotation γ
@@ -23,7 +24,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ..datasets.sequence import Odometry
+from ..errors import InputError
+from .sequence import Odometry, Sequence
 from ..geometry import inverse, matrices_from_xyz_ypr, rot_to_ypr
 
 
@@ -130,3 +132,32 @@ def integrate(odometry: Odometry, T_start: np.ndarray) -> np.ndarray:
     return out
 
 
+def model_from_header(values: dict | None) -> OdometryModel | None:
+    """The :class:`OdometryModel` an odometry file's ``# model:`` header describes (the
+    simulator writes one), or None when there is none or it is another tool's."""
+    if not values:
+        return None
+    try:
+        return OdometryModel(**{**values, "alpha": tuple(values["alpha"])})
+    except (TypeError, KeyError, ValueError):
+        return None
+
+
+def sequence_odometry(seq: Sequence, seed: int = 0) -> tuple[Odometry, OdometryModel, bool]:
+    """The sequence's odometry and its noise model (the file's, else the default model), or,
+    for a sequence without odometry, odometry emulated from its ground-truth poses with the
+    default model; the flag says whether it was emulated."""
+    model = seq.odometry_model or OdometryModel()
+    if seq.odometry is not None:
+        return seq.odometry, model, False
+    if seq.T_world_vehicle is None:
+        raise InputError(seq.root, "the sequence has neither odometry nor ground-truth poses to emulate it from")
+    return emulate_odometry(seq.T_world_vehicle, seq.timestamps, model, seed=seed), model, True
+
+
+def step_sigmas(odo: Odometry, model: OdometryModel) -> np.ndarray:
+    """(M,6) per-step sigmas of the odometry factor from the model at the measured motion."""
+    dt = odo.t_to - odo.t_from
+    v = np.linalg.norm(odo.deltas[:, :2, 3], axis=1) / dt
+    w = rot_to_ypr(odo.deltas[:, :3, :3])[:, 0] / dt
+    return np.stack([model.step_sigma(a, b, c) for a, b, c in zip(v, w, dt)])

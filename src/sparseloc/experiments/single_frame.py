@@ -1,4 +1,4 @@
-"""Single-image localization trials (PAPER Table I).
+"""Single-image localization trials (the paper's Table I).
 
 Each trial starts from a ground-truth pose perturbed by uniform noise — ±noise_m on lon, lat and
 z, ±noise_deg on yaw, pitch and roll, in the vehicle frame — and relocalizes the image with lane

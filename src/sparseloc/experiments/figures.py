@@ -1,4 +1,4 @@
-"""The paper's qualitative figures (PAPER §7): the map reprojected over camera frames, and the
+"""The paper's qualitative figures (Petek et al. 2022, §7): the map reprojected over camera frames, and the
 softmax twin's probabilities and borders beside the evidential network's."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import numpy as np
 from ..costmap import argmax_labels, build_costmap
 from ..geometry import PinholeCamera
 from ..maps import MapIndex
-from ..perception import PerceptionOutput
+from ..observation import PerceptionOutput
 
 DIRECT_RGB = np.array([0.15, 0.35, 1.0])
 ALTERNATIVE_RGB = np.array([1.0, 0.15, 0.1])

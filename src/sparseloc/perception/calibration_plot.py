@@ -1,4 +1,4 @@
-"""The calibration figure (PAPER §2): accuracy vs. predicted probability for the semantic head and
+"""The calibration figure (Petek et al. 2022, §2): accuracy vs. predicted probability for the semantic head and
 RMSE vs. root mean variance for the box coordinates, both against y = x (matplotlib, PNG)."""
 
 from __future__ import annotations

@@ -30,14 +30,26 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+import cv2
 import numpy as np
 
 from .. import __version__
 from ..backend.localizer import LocalizerConfig
+from ..datasets import read_lyft_sequence
 from ..errors import InputError
+from ..evaluation import errors_along, read_tum
+from ..evaluation.plots import plot_errors_along
+from ..maps import MapIndex, read_lanelet2
+from ..perception import DEFAULT_CHECKPOINT
+from ..perception.inference import Perception
+from ..perception.jobs import calibrate
+from ..run import NetworkPerception, dead_reckoning, localize_sequence, localize_sequence_multi, write_results
+from ..sim.oracle import OraclePerception
+from ..sim.pipeline import simulate_drive_dataset, simulate_perception_dataset
+from .figures import FramePanel, plot_reprojection, plot_softmax_vs_evidential
 from .single_frame import SUCCESS_LAT_M, SUCCESS_YAW_DEG, single_frame_trials
 
-# PAPER §7, for the report.
+# the paper (§7), for the report.
 PAPER_TABLE1 = [
     {"noise_m": 0.5, "noise_deg": 2.5, "costmap": "D", "success_rate": 0.52, "lat": 0.26, "z": 0.33, "yaw": 1.17, "pitch": 1.27, "roll": 1.19},
     {"noise_m": 0.5, "noise_deg": 2.5, "costmap": "D+", "success_rate": 0.78, "lat": 0.24, "z": 0.23, "yaw": 1.05, "pitch": 1.00, "roll": 0.97},
@@ -111,6 +123,47 @@ class StageCache:
 
     def drop(self, stage: str) -> None:
         self.keys.pop(stage, None)
+
+
+def code_digest(root: Path | None = None) -> str:
+    """Digest of the package's source: every ``*.py`` under ``root`` (default: the installed
+    ``sparseloc`` package), by relative path and content. Part of every stage's key, so that a
+    change of the code recomputes what it could change, with or without a version bump."""
+    root = Path(root) if root is not None else Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for f in sorted(root.rglob("*.py")):
+        if "__pycache__" in f.parts:
+            continue
+        h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
+class Stages:
+    """Runs the stages of :func:`reproduce`: each is skipped when its key (plus the code digest)
+    matches the cache and its files exist, else recomputed and marked done; its time is added
+    to ``timings``."""
+
+    def __init__(self, cache: StageCache, log: Callable[[str], None], code: str):
+        self.cache, self.log, self.code = cache, log, code
+        self.timings: dict[str, float] = {}
+
+    def run(self, stage: str, key: dict, paths: list[Path], compute: Callable[[], None], *, step: str,
+            doing: str, what: str, timing: str | None = None) -> bool:
+        """``compute()`` unless cached; returns whether it ran. ``step`` e.g. "[3/6]"; ``doing``
+        is logged before computing, "``what``: reusing" when cached."""
+        t = time.time()
+        key = {**key, "code": self.code}
+        ran = not self.cache.valid(stage, key, *paths)
+        if ran:
+            self.cache.drop(stage)
+            self.log(f"{step} {doing}")
+            compute()
+            self.cache.done(stage, key)
+        else:
+            self.log(f"{step} {what}: reusing")
+        name = timing or stage
+        self.timings[name] = self.timings.get(name, 0.0) + time.time() - t
+        return ran
 
 
 def file_digest(path: Path) -> str:
@@ -245,24 +298,12 @@ def write_report(out: Path, report: dict) -> Path:
 # --------------------------------------------------------------------------- the run
 
 
-def _run_dir_valid(d: Path) -> bool:
-    return all((d / f).is_file() for f in ("trajectory.tum", "groundtruth.tum", "metrics.json"))
-
-
 def reproduce(out: str | Path, config: ReproduceConfig = ReproduceConfig(), progress: bool = True,
               log: Callable[[str], None] = print) -> dict:
     """Run (or reuse) every stage and write the report; returns ``report.json``'s content."""
-    from ..datasets import read_lyft_sequence
-    from ..maps import MapIndex, read_lanelet2
-    from ..perception import DEFAULT_CHECKPOINT
-    from ..run import (NetworkPerception, OraclePerception, dead_reckoning, localize_sequence,
-                       localize_sequence_multi, write_results)
-    from ..sim.pipeline import simulate_drive_dataset, simulate_perception_dataset
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    cache = StageCache(out)
-    timings: dict[str, float] = {}
+    stages = Stages(StageCache(out), log, code_digest())
     ckpt = Path(config.checkpoint) if config.checkpoint else Path(DEFAULT_CHECKPOINT)
     if not ckpt.is_file():
         raise InputError(ckpt, "network checkpoint not found" + ("" if config.checkpoint else
@@ -270,50 +311,38 @@ def reproduce(out: str | Path, config: ReproduceConfig = ReproduceConfig(), prog
     ckpt_key = file_digest(ckpt)
 
     # 1. drive
-    t = time.time()
     drive_dir = out / "drive"
     drive_key = {"seed": config.seed, "length_km": config.length_km}
-    if not cache.valid("drive", drive_key, drive_dir / "sparseloc_sim.json"):
-        log(f"[1/6] simulating the {config.length_km:g} km drive (seed {config.seed}) → {drive_dir}")
-        cache.drop("drive")
-        simulate_drive_dataset(drive_dir, seed=config.seed, length_km=config.length_km, overwrite=True,
-                               progress=progress)
-        cache.done("drive", drive_key)
-    else:
-        log(f"[1/6] drive: reusing {drive_dir}")
-    timings["drive"] = time.time() - t
+    stages.run("drive", drive_key, [drive_dir / "sparseloc_sim.json"],
+               lambda: simulate_drive_dataset(drive_dir, seed=config.seed, length_km=config.length_km,
+                                              overwrite=True, progress=progress),
+               step="[1/6]", doing=f"simulating the {config.length_km:g} km drive (seed {config.seed}) → {drive_dir}",
+               what=f"drive: {drive_dir}")
     seq = read_lyft_sequence(drive_dir)
     hd = read_lanelet2(seq.map_path, seq.map_origin)
     index = MapIndex(hd)
     manifest = json.loads((drive_dir / "sparseloc_sim.json").read_text())
 
     # 2. held-out perception set
-    t = time.time()
     held_dir = out / "heldout"
     held_key = {"seed": config.seed + HELDOUT_SEED_OFFSET, "images": config.heldout_images,
                 "per_city": HELDOUT_IMAGES_PER_CITY, "generator": PERCEPTION_SET_VERSION}
-    if not cache.valid("heldout", held_key, held_dir / "sparseloc_sim.json"):
-        log(f"[2/6] rendering {config.heldout_images} held-out perception images → {held_dir}")
-        cache.drop("heldout")
-        simulate_perception_dataset(held_dir, images=config.heldout_images, val_fraction=1.0,
-                                    images_per_city=HELDOUT_IMAGES_PER_CITY,
-                                    seed=config.seed + HELDOUT_SEED_OFFSET, overwrite=True, progress=progress)
-        cache.done("heldout", held_key)
-    else:
-        log(f"[2/6] held-out perception set: reusing {held_dir}")
-    timings["heldout"] = time.time() - t
+    stages.run("heldout", held_key, [held_dir / "sparseloc_sim.json"],
+               lambda: simulate_perception_dataset(held_dir, images=config.heldout_images, val_fraction=1.0,
+                                                   images_per_city=HELDOUT_IMAGES_PER_CITY,
+                                                   seed=config.seed + HELDOUT_SEED_OFFSET, overwrite=True,
+                                                   progress=progress),
+               step="[2/6]", doing=f"rendering {config.heldout_images} held-out perception images → {held_dir}",
+               what="held-out perception set")
 
     # 3. network: D+ and D pose graphs, Table I frames
-    t = time.time()
     runs = out / "runs"
     # the back end's settings are part of what a run depends on (defaults change between versions)
     backend_key = {c: repr(LocalizerConfig(costmap=c)) for c in ("d+", "d")}
     net_key = {"drive": drive_key, "checkpoint": ckpt_key, "trials": config.trials, "backend": backend_key,
                "noise": [list(n) for n in config.noise], "version": __version__}
-    net_paths = [runs / "D+" / "metrics.json", runs / "D" / "metrics.json", out / "table1.json",
-                 out / "table1_trials.csv"]
-    if not cache.valid("network", net_key, *net_paths):
-        cache.drop("network")
+
+    def network_stage() -> None:
         net = NetworkPerception(ckpt, camera_hw=(seq.camera.height, seq.camera.width))
         n_keep = min(config.trials, len(seq))
         keep = set(np.linspace(0, len(seq) - 1, n_keep).round().astype(int).tolist())
@@ -323,7 +352,6 @@ def reproduce(out: str | Path, config: ReproduceConfig = ReproduceConfig(), prog
             if k in keep and p is not None:
                 kept[k] = p
 
-        log(f"[3/6] network perception over {len(seq)} frames, pose graphs D+ and D")
         res = localize_sequence_multi(seq, hd, net, {"D+": LocalizerConfig(costmap="d+"),
                                                      "D": LocalizerConfig(costmap="d")},
                                       seed=config.seed, index=index, progress=progress, on_frame=on_frame)
@@ -336,40 +364,37 @@ def reproduce(out: str | Path, config: ReproduceConfig = ReproduceConfig(), prog
                                        progress=progress)
         write_trials_csv(out / "table1_trials.csv", trials_log)
         (out / "table1.json").write_text(json.dumps(rows, indent=1))
-        cache.done("network", net_key)
-    else:
-        log("[3/6] network runs and Table I: reusing")
-    timings["network + Table I"] = time.time() - t
+
+    stages.run("network", net_key, [runs / "D+" / "metrics.json", runs / "D" / "metrics.json",
+                                    out / "table1.json", out / "table1_trials.csv"], network_stage,
+               step="[3/6]", doing=f"network perception over {len(seq)} frames, pose graphs D+ and D",
+               what="network runs and Table I", timing="network + Table I")
 
     # 4. oracle and odometry only
-    t = time.time()
-    for name, stage in (("oracle", "oracle"), ("odometry", "odometry")):
-        key = {"drive": drive_key, "version": __version__, **({"backend": backend_key} if name == "oracle" else {})}
-        if cache.valid(stage, key, runs / name / "metrics.json"):
-            continue
-        cache.drop(stage)
-        log("[4/6] " + ("pose graph with oracle perception" if name == "oracle" else "dead reckoning (odometry only)"))
-        if name == "oracle":
-            r = localize_sequence(seq, hd, OraclePerception(seq, index, seed=config.seed),
-                                  LocalizerConfig(costmap="d+"), seed=config.seed, index=index, progress=progress)
-        else:
-            r = dead_reckoning(seq, seed=config.seed)
-        write_results(runs / name, seq, r, {"perception": name})
-        cache.done(stage, key)
-    timings["oracle + odometry"] = time.time() - t
+    def oracle_stage() -> None:
+        r = localize_sequence(seq, hd, OraclePerception(seq, index, seed=config.seed),
+                              LocalizerConfig(costmap="d+"), seed=config.seed, index=index, progress=progress)
+        write_results(runs / "oracle", seq, r, {"perception": "oracle"})
+
+    def odometry_stage() -> None:
+        write_results(runs / "odometry", seq, dead_reckoning(seq, seed=config.seed), {"perception": "odometry"})
+
+    stages.run("oracle", {"drive": drive_key, "version": __version__, "backend": backend_key},
+               [runs / "oracle" / "metrics.json"], oracle_stage, step="[4/6]",
+               doing="pose graph with oracle perception", what="oracle", timing="oracle + odometry")
+    stages.run("odometry", {"drive": drive_key, "version": __version__}, [runs / "odometry" / "metrics.json"],
+               odometry_stage, step="[4/6]", doing="dead reckoning (odometry only)", what="odometry",
+               timing="oracle + odometry")
 
     # 5. calibration on the held-out set
-    t = time.time()
-    cal_key = {"heldout": held_key, "checkpoint": ckpt_key, "version": __version__}
-    if not cache.valid("calibration", cal_key, out / "calibration.json", out / "calibration.png"):
-        cache.drop("calibration")
-        log(f"[5/6] calibration on the held-out set ({config.heldout_images} images)")
+    def calibration() -> None:
         cal = calibration_stage(ckpt, held_dir, out / "calibration.png")
         (out / "calibration.json").write_text(json.dumps(cal, indent=1))
-        cache.done("calibration", cal_key)
-    else:
-        log("[5/6] calibration: reusing")
-    timings["calibration"] = time.time() - t
+
+    stages.run("calibration", {"heldout": held_key, "checkpoint": ckpt_key, "version": __version__},
+               [out / "calibration.json", out / "calibration.png"], calibration, step="[5/6]",
+               doing=f"calibration on the held-out set ({config.heldout_images} images)", what="calibration")
+    timings = stages.timings
 
     # 6. figures and report
     t = time.time()
@@ -379,8 +404,6 @@ def reproduce(out: str | Path, config: ReproduceConfig = ReproduceConfig(), prog
     for name in TABLE2_ROWS:
         m = json.loads((runs / name / "metrics.json").read_text())
         table2[name] = {"rmse": m["rmse"], "mae": m["mae"], "max_lat": m.get("max_lat")}
-        from .trajectory import read_tum
-
         trajectories[name] = read_tum(runs / name / "trajectory.tum")[1]
     figures = make_figures(out, seq, index, trajectories, ckpt, config.figure_frames)
     cal = json.loads((out / "calibration.json").read_text())
@@ -405,21 +428,12 @@ def reproduce(out: str | Path, config: ReproduceConfig = ReproduceConfig(), prog
 def calibration_stage(checkpoint: Path, data_dir: Path, plot_path: Path) -> dict:
     """ECE, ENCE, mIoU, AP50 (and the per-bin values) of the network on ``data_dir``'s val
     split; writes the calibration plot."""
-    from ..perception.validation import calibrate
-
     _, summary = calibrate(checkpoint, data_dir, "val", plot=plot_path)
     return summary
 
 
 def make_figures(out: Path, seq, index, trajectories: dict, ckpt: Path, figure_frames: int = 4) -> list[str]:
     """reprojection.png, errors.png, softmax_vs_evidential.png; returns the names written."""
-    import cv2
-
-    from ..perception.inference import Perception
-    from .figures import FramePanel, plot_reprojection, plot_softmax_vs_evidential
-    from .metrics import errors_along
-    from .plots import plot_errors_along
-
     names = []
     net = Perception.from_checkpoint(ckpt)
     ks = np.linspace(0, len(seq) - 1, figure_frames + 2).round().astype(int)[1:-1]
@@ -450,8 +464,6 @@ def make_figures(out: Path, seq, index, trajectories: dict, ckpt: Path, figure_f
 
 def softmax_twin(ckpt: Path):
     """The softmax twin shipped beside a checkpoint (``<name>_softmax.pt``), or None."""
-    from ..perception.inference import Perception
-
     twin = ckpt.with_name(ckpt.stem + "_softmax.pt")
     return Perception.from_checkpoint(twin) if twin.is_file() else None
 
