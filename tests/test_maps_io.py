@@ -100,7 +100,7 @@ def test_map_info_cli_json(fixture_osm):
     r = CliRunner().invoke(main, ["map-info", str(fixture_osm), "--json"])
     assert r.exit_code == 0, r.output
     s = json.loads(r.stdout)
-    assert "centre of the map's extent" in r.stderr   # the frame it fell back to is said
+    assert "centre of its extent" in r.stderr   # the frame it fell back to is said
     for key in ("lanelets", "road_lanelets", "lane_border_km", "traffic_lights", "extent_m"):
         assert key in s
     assert s["road_lanelets"] == 2 and s["traffic_lights"] == 1

@@ -20,7 +20,8 @@ from sparseloc.backend.localizer import LocalizerConfig
 from sparseloc.datasets import read_lyft_sequence
 from sparseloc.maps import MapIndex, TrafficLight, read_map
 from sparseloc.perception import DEFAULT_CHECKPOINT
-from sparseloc.run import NetworkPerception, OraclePerception, localize_sequence, localize_sequence_multi
+from sparseloc.run import NetworkPerception, localize_sequence, localize_sequence_multi
+from sparseloc.sim.oracle import OraclePerception
 from sparseloc.threads import set_threads
 
 

@@ -431,10 +431,8 @@ def simulate_drive_cmd(out, seed, length_km, map_path, origin, fps, overwrite) -
     from .sim.pipeline import simulate_drive_dataset
 
     checked_out(out)
-    if map_path is not None:   # read it here, where the frame rule is said, and check it first
-        read_map_for(map_path, origin)
     m = simulate_drive_dataset(out, seed=seed, length_km=length_km, map_path=map_path, fps=fps,
-                               overwrite=overwrite, origin=origin)
+                               overwrite=overwrite, origin=origin, note=lambda line: click.echo(line, err=True))
     click.echo(f"wrote {m['frames']} frames, {m['length_km']:.2f} km, {m['duration_s']:.0f} s of "
                f"driving in {m['world']} to {out}")
 

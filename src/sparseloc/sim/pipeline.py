@@ -21,7 +21,7 @@ from tqdm import tqdm
 from ..datasets.motion import OdometryModel, emulate_odometry
 from ..errors import InputError
 from ..geometry import PinholeCamera, forward_camera_extrinsic
-from ..maps import MapIndex, read_lanelet2, write_lanelet2
+from ..maps import MapIndex, read_map, write_lanelet2
 from ..outdir import INCOMPLETE_MARKER
 from .city import CityConfig, generate_city
 from .dress import dress_map
@@ -90,12 +90,14 @@ def commit_output(stage: Path, out: Path, manifest: dict) -> None:
 
 
 def build_world(seed: int, map_path: str | Path | None = None, city: CityConfig | None = None,
-                origin=None) -> World:
+                origin=None, note=None) -> World:
     """A generated city, or a dressed real Lanelet2 map (read about ``origin``, else by the
-    frame rule of :func:`sparseloc.maps.read_map`)."""
+    frame rule of :func:`sparseloc.maps.read_map`; ``note`` gets its line about the frame)."""
     if map_path is None:
         return generate_city(seed, city)
-    hd = read_lanelet2(map_path, origin)
+    hd, frame = read_map(map_path, origin)
+    if note is not None and frame.note(map_path):
+        note(frame.note(map_path))
     return dress_map(hd, seed=seed, name=Path(map_path).stem)
 
 
@@ -104,11 +106,12 @@ def simulate_drive_dataset(out: str | Path, *, seed: int = 0, length_km: float =
                            camera: CameraConfig = CameraConfig(),
                            odometry: OdometryModel = OdometryModel(),
                            city: CityConfig | None = None, overwrite: bool = False,
-                           progress: bool = True, origin=None) -> dict:
+                           progress: bool = True, origin=None, note=None) -> dict:
     """Simulate a drive and write it as a Lyft Level 5 dataset; returns the manifest.
 
     ``origin`` (a GeoOrigin): the frame a real ``map_path`` is read about; it is stored as the
-    drive's ``map_origin``, so that ``localize`` reads the map the same way."""
+    drive's ``map_origin``, so that ``localize`` reads the map the same way. ``note`` receives
+    what the user should be told (the map's frame when it is the extent centre)."""
     from .lyft_writer import LyftWriter
     from .render import Appearance, Renderer, encode_jpeg
 
@@ -121,7 +124,7 @@ def simulate_drive_dataset(out: str | Path, *, seed: int = 0, length_km: float =
     out = Path(out)
     stage = prepare_output(out, overwrite)
     try:
-        world = build_world(seed, map_path, city, origin)
+        world = build_world(seed, map_path, city, origin, note)
         graph = LaneGraph(world.map)
         signals = SignalPlan(world.map, seed=world.seed)
         try:
