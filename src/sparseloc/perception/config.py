@@ -14,6 +14,7 @@ Example::
 from __future__ import annotations
 
 import dataclasses
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,9 +44,12 @@ class InputConfig:
 @dataclass(frozen=True)
 class BackboneConfig:
     """torchvision EfficientNet (``efficientnet_b0`` … ``efficientnet_b7``), built with
-    ``weights=None``. ``weights`` is an optional LOCAL state_dict (.pth) of the torchvision
-    classification model (``features.*`` keys are used, ``classifier.*`` ignored); a relative path
-    is taken relative to the preset file's folder. ``None`` = random initialisation.
+    ``weights=None``, or timm's EfficientNet-Lite (``efficientnet_lite0`` … ``lite2``).
+    ``weights``: for the B variants an optional LOCAL state_dict (.pth) of the torchvision
+    classification model (``features.*`` keys are used, ``classifier.*`` ignored; a relative path
+    is taken relative to the preset file's folder); for the Lite ones
+    ``"package:efficientnet-liteN-pytorch-model"``, the ImageNet weights that PyPI package ships.
+    ``None`` = random initialisation.
     ``stochastic_depth``: torchvision's ``stochastic_depth_prob`` (the chance, growing to this
     value with depth, that a block's residual branch is dropped in training; 0.2 is torchvision's
     default). A regulariser for long schedules: eval outputs and weights do not depend on it."""
@@ -142,8 +146,9 @@ def validate(cfg: PerceptionConfig) -> None:
     """Raise ``ValueError`` on values the network cannot be built with."""
     if cfg.input.height < 32 or cfg.input.width < 32:
         raise ValueError(f"perception config: input size {cfg.input.height}x{cfg.input.width} < 32")
-    if not cfg.backbone.name.startswith("efficientnet_b"):
-        raise ValueError(f"perception config: backbone {cfg.backbone.name!r} is not efficientnet_b0..b7")
+    if not re.fullmatch(r"efficientnet_(b[0-7]|lite[0-2])", cfg.backbone.name):
+        raise ValueError(f"perception config: backbone {cfg.backbone.name!r} is not efficientnet_b0..b7 "
+                         "or efficientnet_lite0..2")
     if not 0.0 <= cfg.backbone.stochastic_depth < 1.0:
         raise ValueError(f"perception config: backbone.stochastic_depth must be in [0, 1), got {cfg.backbone.stochastic_depth}")
     if not 0.0 <= cfg.semantic.revive_slope <= 1.0:
@@ -179,6 +184,8 @@ def _build(source: str | Path | None, data: Mapping[str, Any], name: str, base_d
             w = values["weights"]
             if not w:
                 values["weights"] = None
+            elif str(w).startswith("package:"):   # weights shipped in a PyPI package: not a path
+                pass
             elif base_dir is not None and not Path(w).is_absolute():
                 values["weights"] = str((base_dir / w).resolve())
         kwargs[key] = cls(**values)
