@@ -8,9 +8,9 @@ Every reader returns the same small dataclasses (:class:`Sequence`, :class:`Odom
 
 from .bdd100k import Bdd100kSet, BddSample
 from .lyft import list_scenes, read_lyft_sequence
-from .motion import OdometryModel, emulate_odometry, integrate, sequence_odometry, step_sigmas
+from .motion import emulate_odometry, integrate, sequence_odometry, step_sigmas
 from .odometry import read_odometry, read_odometry_model, write_odometry
-from .sequence import Odometry, Sequence
+from .sequence import Odometry, OdometryModel, Sequence
 
 __all__ = [
     "Sequence", "Odometry", "read_lyft_sequence", "list_scenes", "read_odometry",

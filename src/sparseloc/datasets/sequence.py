@@ -2,17 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ..geometry import PinholeCamera
 from ..maps import GeoOrigin
-
-if TYPE_CHECKING:   # the model lives with the emulation, which reads Sequence
-    from .motion import OdometryModel
 
 
 @dataclass(frozen=True)
@@ -34,6 +30,40 @@ class Odometry:
 
     def __len__(self) -> int:
         return len(self.deltas)
+
+
+@dataclass(frozen=True)
+class OdometryModel:
+    """Noise of the emulated odometry (SI units; α in Thrun's convention)."""
+
+    alpha: tuple[float, float, float, float, float, float] = (2.5e-4, 1e-4, 2e-7, 1e-4, 1e-7, 1e-5)
+    scale_bias: float = 0.015        # b_v, relative
+    yaw_rate_bias: float = np.radians(0.02)   # b_ω, rad/s
+    sigma_z: float = 0.005           # m per step
+    sigma_pitch: float = np.radians(0.05)     # rad per step
+    sigma_roll: float = np.radians(0.05)
+
+    def __post_init__(self) -> None:
+        vals = [*self.alpha, self.scale_bias, self.yaw_rate_bias, self.sigma_z, self.sigma_pitch,
+                self.sigma_roll]
+        if len(self.alpha) != 6 or not all(np.isfinite(vals)) or min(self.alpha) < 0:
+            raise ValueError(f"odometry model needs six non-negative alphas and finite biases, got {self}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["alpha"] = list(self.alpha)
+        return d
+
+    def step_sigma(self, v: float, omega: float, dt: float) -> np.ndarray:
+        """(6,) standard deviation of one step's [ω (rad), v (m)] in GTSAM tangent order, for a
+        step of duration ``dt`` at speed ``v`` and yaw rate ``omega`` (random part plus bias)."""
+        a = self.alpha
+        sv = np.sqrt(a[0] * v**2 + a[1] * omega**2) * dt + abs(self.scale_bias * v * dt)
+        sw = np.sqrt(a[2] * v**2 + a[3] * omega**2) * dt + abs(self.yaw_rate_bias * dt)
+        sg = np.sqrt(a[4] * v**2 + a[5] * omega**2) * dt
+        # floors keep the information finite when the car stands still
+        return np.array([max(self.sigma_roll, 5e-4), max(self.sigma_pitch, 5e-4), max(np.hypot(sw, sg), 5e-4),
+                         max(sv, 5e-3), max(abs(v * dt) * sw / 2.0, 5e-3), max(self.sigma_z, 5e-3)])
 
 
 @dataclass(frozen=True)

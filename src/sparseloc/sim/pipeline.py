@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from ..datasets.motion import OdometryModel, emulate_odometry
+from ..datasets import OdometryModel, emulate_odometry
 from ..errors import InputError
 from ..geometry import PinholeCamera, forward_camera_extrinsic
 from ..maps import MapIndex, read_map, write_lanelet2
