@@ -227,3 +227,21 @@ def test_streaming_ap_and_merge_match_reference():
         assert getattr(b, k) == pytest.approx(getattr(a, k), abs=1e-12), k
     np.testing.assert_array_equal(a.reliability.count, b.reliability.count)
     np.testing.assert_array_equal(a.box_calibration.count, b.box_calibration.count)
+
+
+def test_raw_metrics_are_those_of_the_checkpoint_without_its_recalibration(planted, tmp_path):
+    """``ece_raw`` / ``ence_raw`` are the metrics of the same network with its recalibration
+    taken out of the checkpoint (an independent run on a stripped copy)."""
+    import torch
+
+    r = _invoke("--data", planted["data"], "--checkpoint", planted["ckpt"], "--json")
+    got = json.loads(r.output)
+    state = torch.load(planted["ckpt"], map_location="cpu", weights_only=True)
+    assert "recalibration" in state            # train() fits one after its last epoch
+    stripped = {k: v for k, v in state.items() if k not in ("recalibration", "recalibration_fit")}
+    torch.save(stripped, tmp_path / "raw.pt")
+    raw = json.loads(_invoke("--data", planted["data"], "--checkpoint", tmp_path / "raw.pt", "--json").output)
+    assert got["ece_raw"] == pytest.approx(raw["ece"], abs=1e-9)
+    assert (got["ence_raw"] is None and raw["ence"] is None) or got["ence_raw"] == pytest.approx(raw["ence"], abs=1e-9)
+    assert raw["ece_raw"] == raw["ece"]          # nothing to take out: raw is the shipped
+    assert got["ece"] != got["ece_raw"]          # the recalibration changed it

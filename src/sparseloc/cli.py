@@ -181,11 +181,14 @@ def map_info(map_path: str, as_json: bool, origin) -> None:
               help="Localize a frame whose image is unusable (corrupt, missing, another size) by "
                    "odometry alone, with a warning, and list it in metrics.json (skipped_frames). "
                    "Without it the run stops there, after writing the results of the frames before.")
+@click.option("--no-overlap-check", is_flag=True,
+              help="Start even when the drive does not begin on the map's roads (a start off the "
+                   "mapped area, e.g. in a car park); by default such a drive stops before the first frame.")
 @click.option("--seed", default=0, show_default=True, help="Seed of the oracle's errors and of the prior's noise.")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder for the results.")
 @threads_option
 def localize_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, window, no_lights, no_ground, yaw_bias,
-                 skip_bad_frames, seed, out) -> None:
+                 skip_bad_frames, no_overlap_check, seed, out) -> None:
     """Localize a drive in a sparse HD map: the main job.
 
     \b
@@ -219,7 +222,8 @@ def localize_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, window
         checkpoint = str(DEFAULT_CHECKPOINT)
     opts = LocalizeOptions(sequence, out, "oracle" if oracle else checkpoint, map_path=map_path, origin=origin,
                            costmap=costmap, window=window, use_lights=not no_lights, ground=not no_ground,
-                           yaw_bias=yaw_bias, skip_bad_frames=skip_bad_frames, seed=seed)
+                           yaw_bias=yaw_bias, skip_bad_frames=skip_bad_frames, seed=seed,
+                           check_overlap=not no_overlap_check)
     try:
         res, m = localize_job(opts, note=lambda line: click.echo(line, err=True))
     except Interrupted as e:
@@ -321,7 +325,8 @@ def calibration_cmd(data_dir, split, checkpoint, bins, max_images, as_json, plot
     ENCE floor: the ENCE a perfectly calibrated predictor with the same sigmas would score
            (errors drawn from them; sparse bins add sampling noise); the ENCE is only
            meaningful well above it.
-    With --json the keys are: ece, ence, ence_floor, miou, ap50 (fractions), iou_direct,
+    With --json the keys are: ece, ence, ence_floor, ece_raw and ence_raw (the network's own
+    uncertainties, before the checkpoint's recalibration), miou, ap50 (fractions), iou_direct,
     iou_alternative, iou_background, images, pixels, detections, gt_boxes, matched_boxes,
     bins, reliability and box_calibration (the per-bin values of the plot), checkpoint,
     epoch, data, split; null where a metric is undefined.
@@ -348,9 +353,11 @@ def calibration_cmd(data_dir, split, checkpoint, bins, max_images, as_json, plot
 
     click.echo(f"{checkpoint} (epoch {summary['epoch']}) on {data_dir} [{split}]: {res.images} images")
     rows = [
-        ("ECE (semantic)", pct(summary["ece"]), f"{bins} probability bins, {res.pixels} pixels"),
+        ("ECE (semantic)", pct(summary["ece"]), f"{bins} probability bins, {res.pixels} pixels; "
+                                                f"{pct(summary['ece_raw']).strip()} before the recalibration"),
         ("ENCE (boxes)", pct(summary["ence"]), f"{bins} sigma bins, {res.matched_boxes} matched boxes; "
-                                               f"a calibrated predictor would score {pct(summary['ence_floor']).strip()}"),
+                                               f"a calibrated predictor would score {pct(summary['ence_floor']).strip()}; "
+                                               f"{pct(summary['ence_raw']).strip()} before the recalibration"),
         ("mIoU drivable", pct(summary["miou"]),
          f"direct {pct(summary['iou_direct']).strip()}, alternative {pct(summary['iou_alternative']).strip()}"),
         ("AP50 lights", pct(summary["ap50"]), f"{res.detections} detections, {res.gt_boxes} ground-truth boxes"),

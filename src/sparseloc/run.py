@@ -327,6 +327,7 @@ class LocalizeOptions:
     yaw_bias: bool = False
     skip_bad_frames: bool = False
     seed: int = 0
+    check_overlap: bool = True
 
 
 def localize_job(opts: LocalizeOptions, note: Callable[[str], None] = lambda s: None
@@ -361,7 +362,7 @@ def localize_job(opts: LocalizeOptions, note: Callable[[str], None] = lambda s: 
     out = Path(opts.out)
     try:
         res = localize_sequence(seq, hd, perception, cfg, seed=opts.seed, index=index,
-                                skip_bad_frames=opts.skip_bad_frames)
+                                skip_bad_frames=opts.skip_bad_frames, check_overlap=opts.check_overlap)
     except Interrupted as e:
         if e.partial:
             write_results(out, seq, e.partial["estimate"], {**extra, "interrupted": True, "stopped_at_frame": e.frame})

@@ -24,8 +24,10 @@ def calibrate(checkpoint: str | Path, data_dir: str | Path, split: str = "val", 
               device: str | None = None) -> tuple[ValidationResult, dict[str, Any]]:
     """A checkpoint over one split of a BDD100K-layout folder (``sparseloc calibration``).
 
-    Returns the :class:`ValidationResult` and its JSON summary (``to_dict`` plus ``checkpoint``,
-    ``epoch``, ``data``, ``split``); writes the calibration plot to ``plot`` when given.
+    Returns the :class:`ValidationResult` (as shipped: with the checkpoint's recalibration) and
+    its JSON summary (``to_dict`` plus ``ece_raw`` / ``ence_raw``, the same metrics of the
+    network's own uncertainties before the recalibration, ``checkpoint``, ``epoch``, ``data``,
+    ``split``); writes the calibration plot to ``plot`` when given.
     Raises:
         InputError: missing data folder or split, bad checkpoint.
     """
@@ -38,8 +40,17 @@ def calibrate(checkpoint: str | Path, data_dir: str | Path, split: str = "val", 
         raise InputError(dataset.set.image_dir, f"split {split!r} has no usable images (with drivable masks)")
     loader = DataLoader(dataset, batch_size=net.batch_size, shuffle=False, collate_fn=collate)
     res = validate(net.model, loader, net.device, n_bins=bins)
-    summary = {**res.to_dict(), "checkpoint": str(checkpoint), "epoch": net.epoch,
-               "data": str(data_dir), "split": split}
+    raw = res
+    shipped = net.model.recalibration
+    if shipped.to_dict() != Recalibration().to_dict():   # a second pass without the recalibration
+        net.model.recalibration = Recalibration()
+        try:
+            raw = validate(net.model, loader, net.device, n_bins=bins)
+        finally:
+            net.model.recalibration = shipped
+    raw_d = raw.to_dict()
+    summary = {**res.to_dict(), "ece_raw": raw_d["ece"], "ence_raw": raw_d["ence"], "checkpoint": str(checkpoint),
+               "epoch": net.epoch, "data": str(data_dir), "split": split}
     if plot:
         plot_calibration(plot, res.reliability, res.box_calibration, res.ece, res.ence,
                          title=f"{Path(str(checkpoint)).name} on {split} ({res.images} images)")
