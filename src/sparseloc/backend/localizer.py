@@ -156,10 +156,7 @@ class Localizer:
         sigma = np.asarray(sigma, dtype=float)
         if sigma.shape != (6,) or not np.all(sigma > 0):
             raise ValueError(f"prior sigma must be 6 positive numbers, got {sigma}")
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(self.config.relinearize_threshold)
-        params.relinearizeSkip = 1
-        self._smoother = gtsam.IncrementalFixedLagSmoother(float(self.config.window - 1) + 0.5, params)
+        self._smoother = self._new_smoother()
         self.matcher.reset()
         self._k = -1
         self._cov = np.diag(sigma**2)   # covariance of the newest pose (its tangent space)
@@ -171,6 +168,13 @@ class Localizer:
         self.scale = 1.0     # the current estimate of the wheel-odometry scale (1: not estimated)
         self.yaw_bias = 0.0  # ... and of its yaw-rate bias, rad/s (0: not estimated)
         self._last_t: float | None = None
+
+    def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
+        """An empty fixed-lag smoother over the last ``window`` poses (iSAM2 inside)."""
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self.config.relinearize_threshold)
+        params.relinearizeSkip = 1
+        return gtsam.IncrementalFixedLagSmoother(float(self.config.window - 1) + 0.5, params)
 
     @property
     def initialized(self) -> bool:
@@ -288,10 +292,7 @@ class Localizer:
         """A new smoother holding X(k) at ``guess`` with prior covariance ``P_guess`` and this
         frame's own factors; returns its estimate."""
         self.restarts += 1
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(self.config.relinearize_threshold)
-        params.relinearizeSkip = 1
-        self._smoother = gtsam.IncrementalFixedLagSmoother(float(self.config.window - 1) + 0.5, params)
+        self._smoother = self._new_smoother()
         P = 0.5 * (P_guess + P_guess.T) + 1e-9 * np.eye(6)
         graph = gtsam.NonlinearFactorGraph(frame_graph)
         graph.add(gtsam.PriorFactorPose3(X(k), guess, gtsam.noiseModel.Gaussian.Covariance(P)))
