@@ -104,10 +104,7 @@ def read_map_for(map_path, origin=None, sequence_origin=None):
     falls back to the centre of the map's extent."""
     from .maps import read_map
 
-    hd, frame = read_map(map_path, origin, sequence_origin)
-    if frame.note(map_path):
-        click.echo(frame.note(map_path), err=True)
-    return hd
+    return read_map(map_path, origin, sequence_origin, note=lambda line: click.echo(line, err=True))[0]
 
 
 def checked_out(out, option: str = "--out", file: bool = False):

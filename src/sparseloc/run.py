@@ -348,9 +348,7 @@ def localize_job(opts: LocalizeOptions, note: Callable[[str], None] = lambda s: 
     mp = opts.map_path or seq.map_path
     if mp is None:
         raise InputError(opts.sequence, "no map.osm in the sequence: pass --map MAP.osm")
-    hd, frame = read_map(mp, opts.origin, seq.map_origin)
-    if frame.note(mp):
-        note(frame.note(mp))
+    hd, _ = read_map(mp, opts.origin, seq.map_origin, note=note)
     index = MapIndex(hd)
     cfg = LocalizerConfig(window=opts.window, costmap=opts.costmap.lower(), use_lights=opts.use_lights,
                           estimate_yaw_bias=opts.yaw_bias)

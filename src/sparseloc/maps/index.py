@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -92,47 +93,44 @@ class MapIndex:
     def __len__(self) -> int:
         return len(self.points)
 
-    def _lanes(self):
+    @cached_property
+    def lane_centres(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, cKDTree | None]:
         """Centre lines of the road lanelets, built on first use: points (K,2), unit driving
-        directions (K,2), half widths (K,), in a KD-tree."""
-        if getattr(self, "_lane_tree", False) is False:
-            pts, dirs, half = [], [], []
-            for ll in self.map.road_lanelets:
-                left = self.map.lines[ll.left].points[::-1 if ll.left_inverted else 1, :2]
-                right = self.map.lines[ll.right].points[::-1 if ll.right_inverted else 1, :2]
-                if len(left) < 2 or len(right) < 2:
-                    continue
-                n = max(2, int(np.ceil(max(_length(left), _length(right)) / self.spacing)) + 1)
-                a, b = _at_fractions(left, n), _at_fractions(right, n)
-                c = 0.5 * (a + b)
-                d = np.gradient(c, axis=0)
-                norm = np.linalg.norm(d, axis=1)
-                ok = norm > 1e-9
-                pts.append(c[ok])
-                dirs.append(d[ok] / norm[ok, None])
-                half.append(0.5 * np.linalg.norm(a - b, axis=1)[ok])
-            self._lane_points = np.concatenate(pts) if pts else np.zeros((0, 2))
-            self._lane_dirs = np.concatenate(dirs) if dirs else np.zeros((0, 2))
-            self._lane_half = np.concatenate(half) if half else np.zeros(0)
-            self._lane_tree = cKDTree(self._lane_points) if len(self._lane_points) else None
-        return self._lane_tree
+        directions (K,2), half widths (K,), and a KD-tree of the points (None when K = 0)."""
+        pts, dirs, half = [], [], []
+        for ll in self.map.road_lanelets:
+            left = self.map.lines[ll.left].points[::-1 if ll.left_inverted else 1, :2]
+            right = self.map.lines[ll.right].points[::-1 if ll.right_inverted else 1, :2]
+            if len(left) < 2 or len(right) < 2:
+                continue
+            n = max(2, int(np.ceil(max(_length(left), _length(right)) / self.spacing)) + 1)
+            a, b = _at_fractions(left, n), _at_fractions(right, n)
+            c = 0.5 * (a + b)
+            d = np.gradient(c, axis=0)
+            norm = np.linalg.norm(d, axis=1)
+            ok = norm > 1e-9
+            pts.append(c[ok])
+            dirs.append(d[ok] / norm[ok, None])
+            half.append(0.5 * np.linalg.norm(a - b, axis=1)[ok])
+        P = np.concatenate(pts) if pts else np.zeros((0, 2))
+        return (P, np.concatenate(dirs) if dirs else np.zeros((0, 2)),
+                np.concatenate(half) if half else np.zeros(0), cKDTree(P) if len(P) else None)
 
     def on_road(self, T_world_vehicle, max_offset: float = 1.0, max_angle_deg: float = 30.0) -> bool:
         """Whether the vehicle stands in a road lanelet and heads its way: some lanelet centre
         point lies within its half width + ``max_offset`` m (horizontally) of the vehicle and
         runs within ``max_angle_deg`` of the vehicle's heading (its x axis)."""
-        tree = self._lanes()
+        points, dirs, half, tree = self.lane_centres
         if tree is None:
             return False
         T = as_matrix(T_world_vehicle)
         xy, heading = T[:2, 3], T[:2, 0] / max(np.linalg.norm(T[:2, 0]), 1e-12)
-        r = float(self._lane_half.max()) + max_offset
-        idx = np.asarray(tree.query_ball_point(xy, r), dtype=np.int64)
+        idx = np.asarray(tree.query_ball_point(xy, float(half.max()) + max_offset), dtype=np.int64)
         if not len(idx):
             return False
-        dist = np.linalg.norm(self._lane_points[idx] - xy, axis=1)
-        aligned = self._lane_dirs[idx] @ heading >= np.cos(np.radians(max_angle_deg))
-        return bool(np.any(aligned & (dist <= self._lane_half[idx] + max_offset)))
+        dist = np.linalg.norm(points[idx] - xy, axis=1)
+        aligned = dirs[idx] @ heading >= np.cos(np.radians(max_angle_deg))
+        return bool(np.any(aligned & (dist <= half[idx] + max_offset)))
 
     def near(self, xy: np.ndarray, radius: float) -> np.ndarray:
         """Indices (K,) of border points within ``radius`` (horizontal) of ``xy`` (2,)."""

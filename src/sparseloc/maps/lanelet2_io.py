@@ -165,7 +165,7 @@ def read_lanelet2(path: str | os.PathLike, origin: GeoOrigin | None = None, *,
 
 def read_map(path: str | os.PathLike, origin: GeoOrigin | None = None,
              sequence_origin: GeoOrigin | None = None, *,
-             require_road: bool = True) -> tuple[HdMap, MapFrame]:
+             require_road: bool = True, note=None) -> tuple[HdMap, MapFrame]:
     """Load a map in the frame chosen by :func:`~sparseloc.maps.frame.choose_map_frame`.
 
     Args:
@@ -173,8 +173,10 @@ def read_map(path: str | os.PathLike, origin: GeoOrigin | None = None,
         origin: the user's origin (``--origin``); wins over everything.
         sequence_origin: the drive's own ``map_origin`` (used when ``origin`` is None).
         require_road: raise when the map has no road lanelet (a localization map needs one).
+        note: called with :meth:`MapFrame.note`'s line when there is one (the frame fell back
+            to the extent centre), for the caller to show the user.
     Returns:
-        the map and its :class:`MapFrame` (``source == "extent"``: the caller should say so).
+        the map and its :class:`MapFrame`.
     Raises:
         MapError: one line naming the file and what is wrong with it (also for a point that is
             not finite or lies absurdly far from the origin).
@@ -257,6 +259,8 @@ def read_map(path: str | os.PathLike, origin: GeoOrigin | None = None,
     if require_road and not hd.road_lanelets:
         n = len(lanelets)
         raise MapError(path, "map has no road lanelets" + (f" (it has {n} lanelets of other subtypes)" if n else ""))
+    if note is not None and frame.note(path):
+        note(frame.note(path))
     return hd, frame
 
 

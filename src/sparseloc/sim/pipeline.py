@@ -95,9 +95,7 @@ def build_world(seed: int, map_path: str | Path | None = None, city: CityConfig 
     frame rule of :func:`sparseloc.maps.read_map`; ``note`` gets its line about the frame)."""
     if map_path is None:
         return generate_city(seed, city)
-    hd, frame = read_map(map_path, origin)
-    if note is not None and frame.note(map_path):
-        note(frame.note(map_path))
+    hd, _ = read_map(map_path, origin, note=note)
     return dress_map(hd, seed=seed, name=Path(map_path).stem)
 
 
