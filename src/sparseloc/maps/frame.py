@@ -35,7 +35,7 @@ class MapFrame:
         one that silently misplaces a drive written about another origin), else None."""
         if self.source != "extent" or self.origin is None:
             return None
-        return (f"note: {map_path}: no --origin and no map_origin in the sequence; reading the map about "
+        return (f"note: {map_path}: no --origin and no map_origin from a drive; reading the map about "
                 f"the centre of its extent (lat {self.origin.lat:.7f}, lon {self.origin.lon:.7f})")
 
 
