@@ -130,6 +130,10 @@ def test_kl_annealing_schedule():
     assert kl_annealing(10_000, 100) == 1.0
     with pytest.raises(ValueError):
         kl_annealing(1, 0)
+    assert kl_annealing(50, 100, epochs=0.5) == 1.0 and kl_annealing(25, 100, epochs=0.5) == pytest.approx(0.5)
+    assert kl_annealing(0, 100, epochs=0) == 1.0
+    with pytest.raises(ValueError):
+        kl_annealing(1, 100, epochs=-1)
 
 
 def _nig_sample(n: int, seed: int):

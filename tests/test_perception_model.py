@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import torchvision
@@ -286,3 +287,56 @@ def test_stochastic_depth_reaches_the_trunk_and_only_trains():
     assert not torch.allclose(f1, f2)                  # training: residual branches dropped at random
     with pytest.raises(ValueError, match="stochastic_depth"):
         validate(tiny_cfg(**{"backbone.stochastic_depth": 1.0}))
+
+
+def test_edge_coding_is_one_independent_nig_per_edge():
+    """``roi.box_coding = "edges"``: targets are each edge's offset over the proposal's extent,
+    decoding inverts them, and the pixel variances are the (diagonal) linear propagation."""
+    from sparseloc.perception.heads import EdgeBoxCoder
+
+    torch.manual_seed(1)
+    weights = (10.0, 10.0, 10.0, 10.0)
+    coder = EdgeBoxCoder(weights)
+    proposals = torch.tensor([[10.0, 20.0, 18.0, 40.0], [50.0, 5.0, 70.0, 15.0]], dtype=torch.float64)
+    gt = proposals + torch.tensor([[1.0, -2.0, 0.5, 3.0], [-4.0, 1.0, 2.0, -1.0]], dtype=torch.float64)
+    t = coder.encode([gt], [proposals])[0]
+    w, h = proposals[:, 2] - proposals[:, 0], proposals[:, 3] - proposals[:, 1]
+    by_hand = torch.stack([10 * (gt[:, 0] - proposals[:, 0]) / w, 10 * (gt[:, 1] - proposals[:, 1]) / h,
+                           10 * (gt[:, 2] - proposals[:, 2]) / w, 10 * (gt[:, 3] - proposals[:, 3]) / h], dim=1)
+    torch.testing.assert_close(t, by_hand)
+    torch.testing.assert_close(coder.decode_single(t, proposals), gt)
+
+    gamma = 0.5 * torch.randn(2, 4, dtype=torch.float64)
+    nu, alpha, beta = (torch.rand(2, 4, dtype=torch.float64) + 1.1 for _ in range(3))
+    boxes, var_a, var_e = nig_pixel_variances((gamma, nu, alpha, beta), proposals, weights, 4.0, "edges")
+    torch.testing.assert_close(boxes, coder.decode_single(gamma, proposals))
+    for i in range(2):
+        jac = torch.autograd.functional.jacobian(lambda g: coder.decode_single(g[None], proposals[i : i + 1])[0], gamma[i])
+        torch.testing.assert_close(jac, torch.diag(torch.diagonal(jac)))   # edges independent
+        sigma2 = beta[i] / (alpha[i] - 1)
+        torch.testing.assert_close(var_a[i], (jac**2) @ sigma2)
+        torch.testing.assert_close(var_e[i], (jac**2) @ (sigma2 / nu[i]))
+    # the centre's variance from edge samples is the matcher's (v_x1 + v_x2) / 4
+    from sparseloc.matching import box_center_variance
+
+    g = gamma[0] + torch.randn(200_000, 4, dtype=torch.float64) * torch.sqrt(beta[0] / (alpha[0] - 1))
+    b = coder.decode_single(g, proposals[0:1].expand(len(g), 4))
+    centre_var = torch.stack([(0.5 * (b[:, 0] + b[:, 2])).var(), (0.5 * (b[:, 1] + b[:, 3])).var()])
+    np.testing.assert_allclose(box_center_variance(var_a[0:1].numpy())[0], centre_var.numpy(), rtol=0.02)
+
+
+def test_exp_evidence_is_the_exponential_of_the_head_output():
+    from sparseloc.perception.heads import EXP_CLAMP, SemanticHead
+
+    torch.manual_seed(2)
+    feats = [torch.randn(1, 8, 12 // s, 16 // s) for s in (1, 2, 4, 4)]
+    logits_head = SemanticHead(8, 4, 6, 3, mode="softmax").eval()
+    exp_head = SemanticHead(8, 4, 6, 3, mode="evidential", evidence="exp").eval()
+    exp_head.load_state_dict(logits_head.state_dict())
+    with torch.no_grad():
+        x = 40 * logits_head(feats, (24, 32))
+        exp_head.classifier.weight.mul_(40)
+        exp_head.classifier.bias.mul_(40)
+        e = exp_head(feats, (24, 32))
+    torch.testing.assert_close(e, torch.exp(torch.clamp(x, max=EXP_CLAMP)), rtol=1e-4, atol=1e-5)
+    assert float(x.max()) > EXP_CLAMP and torch.isfinite(e.half()).all()

@@ -26,6 +26,8 @@ from ..errors import InputError
 CONFIG_DIR = Path(__file__).resolve().parents[3] / "configs"
 
 SEMANTIC_MODES = ("evidential", "softmax")
+EVIDENCE_ACTIVATIONS = ("relu", "exp")
+BOX_CODINGS = ("center", "edges")
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,8 @@ class SemanticConfig:
     convs_per_level: int = 1
     revive_slope: float = 0.0  # training only: gradient slope below the evidence ReLU where it
                                # would raise the output (see heads.evidence_relu); 0 = plain ReLU
+    evidence: str = "relu"     # evidence activation: "relu" (the paper) or "exp" (e = exp(x),
+                               # clamped; see heads.SemanticHead and docs/perception.md)
 
 
 @dataclass(frozen=True)
@@ -100,7 +104,10 @@ class RpnConfig:
 @dataclass(frozen=True)
 class RoiConfig:
     """RoI head: ``MultiScaleRoIAlign`` + ``TwoMLPHead`` + NIG box predictor (background + traffic
-    light). ``nig_lambda`` weighs the evidential regulariser |y−γ|(2υ+α)."""
+    light). ``nig_lambda`` weighs the evidential regulariser |y−γ|(2υ+α). ``box_coding``: what the
+    four NIGs regress — ``"center"`` (torchvision's (dx, dy, dw, dh), so x_min and x_max share one
+    variance and are correlated) or ``"edges"`` (each box edge's offset from the proposal's edge
+    over the proposal's extent: one independent NIG per edge, as the paper writes)."""
 
     sampling_ratio: int = 2
     output_size: int = 7
@@ -114,6 +121,7 @@ class RoiConfig:
     nms_thresh: float = 0.5
     detections_per_img: int = 50
     nig_lambda: float = 0.04
+    box_coding: str = "center"
 
 
 @dataclass(frozen=True)
@@ -155,6 +163,10 @@ def validate(cfg: PerceptionConfig) -> None:
         raise ValueError(f"perception config: semantic.revive_slope must be in [0, 1], got {cfg.semantic.revive_slope}")
     if cfg.semantic.mode not in SEMANTIC_MODES:
         raise ValueError(f"perception config: semantic.mode {cfg.semantic.mode!r} not in {SEMANTIC_MODES}")
+    if cfg.semantic.evidence not in EVIDENCE_ACTIVATIONS:
+        raise ValueError(f"perception config: semantic.evidence {cfg.semantic.evidence!r} not in {EVIDENCE_ACTIVATIONS}")
+    if cfg.roi.box_coding not in BOX_CODINGS:
+        raise ValueError(f"perception config: roi.box_coding {cfg.roi.box_coding!r} not in {BOX_CODINGS}")
     if len(cfg.rpn.anchor_sizes) != 4:
         raise ValueError("perception config: rpn.anchor_sizes needs one list per level (strides 4/8/16/32)")
     if len({len(s) for s in cfg.rpn.anchor_sizes}) != 1:

@@ -18,20 +18,33 @@ pose graph on tuning drive 11 was worse (first 400 frames, MAE lat 0.54 → 0.81
 so the shipped network and the presets keep 0 (the plain ReLU). From scratch with 0.5 it trailed
 the plain ReLU at every epoch (val mIoU 0.475 against 0.578 after 3 of 7) and was stopped.
 
+Evidence activation (``semantic.evidence``): ``relu`` (the paper) or ``exp`` (e = exp(x), x
+clamped to ≤ :data:`EXP_CLAMP`). Under the sum-of-squares loss the gradient with respect to the
+true class's evidence falls as 1/e³ while a calibrated 99 % pixel needs e ≈ 200 (p = (e+1)/(e+3)
+for K = 3), so a linear (ReLU) output stops far below that and the Dirichlet comes out
+under-confident; through exp the gradient with respect to the head's output falls only as 1/e²
+and e ≈ 200 is x ≈ 5.3 (docs/perception.md, "Calibration from the network itself").
+
 Box head: torchvision ``RoIHeads`` with a box predictor that outputs, per RoI, the class logits
 (background, traffic light) and a class-agnostic Normal-Inverse-Gamma NIG(γ, υ, α, β) for each of
-the four *encoded* box coordinates (dx, dy, dw, dh of ``BoxCoder``, weights (10, 10, 5, 5)).
+four encoded box coordinates, by ``roi.box_coding``:
+
+- ``edges`` (the paper's "each coordinate regressed as a NIG"): t = (wx·(x1 − p_x1)/p_w,
+  wy·(y1 − p_y1)/p_h, wx2·(x2 − p_x2)/p_w, wy2·(y2 − p_y2)/p_h) of the proposal p
+  (:class:`EdgeBoxCoder`). Decoding is linear, so each edge's pixel variance is exactly
+  (p_w/wx)²·σ²_t (x edges; likewise y) and the four edges are independent: a box centre's
+  variance is (Var x1 + Var x2)/4, as the light matcher assumes.
+- ``center`` (torchvision's ``BoxCoder``, (dx, dy, dw, dh), the former networks): variances
+  mapped to pixels by first-order propagation through the decoding
+  (x1 = cx + w·dx/wx − ½ w·exp(dw/ww) …):
+  ``Var(x1) = Var(x2) = (w/wx)²·σ²_dx + (½ w'/ww)²·σ²_dw`` with w the proposal width and w' the
+  decoded width; likewise for y. x1 and x2 share one variance and are correlated (the centre's
+  variance is (w/wx)²·σ²_dx alone), which the per-edge variances cannot say.
+
 Constraints by softplus: υ = softplus(·) + ε, α = softplus(·) + 1 + ε, β = softplus(·) + ε.
-
-Training loss (positives only, mean over positive RoIs and coordinates):
-``NLL_StudentT(y | γ, υ, α, β) + λ · |y − γ| · (2υ + α)`` with λ = ``nig_lambda`` (0.04).
-
-Eval: boxes = ``BoxCoder.decode(γ)``; variances in the encoded space, aleatoric β/(α−1) and
-epistemic β/(υ(α−1)), are mapped to pixels by first-order propagation through the decoding
-(x1 = cx + w·dx/wx − ½ w·exp(dh/ww) …, coordinates independent):
-``Var(x1) = Var(x2) = (w/wx)²·σ²_dx + (½ w'/ww)²·σ²_dw`` with w the proposal width and w' the
-decoded width; likewise for y with h, wy, wh. Clipping to the image leaves the variances as they
-are. The covariance between x1 and x2 is dropped (only per-coordinate variances are reported).
+Training loss (positives only): ``NLL_StudentT(y | γ, υ, α, β) + λ · |y − γ| · (2υ + α)`` with
+λ = ``nig_lambda`` (0.04). Eval: boxes decoded from γ; aleatoric β/(α−1) and epistemic
+β/(υ(α−1)) variances in pixels as above. Clipping to the image leaves the variances as they are.
 """
 
 from __future__ import annotations
@@ -40,12 +53,15 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torchvision.models.detection._utils import BoxCoder
 from torchvision.models.detection.roi_heads import RoIHeads
 from torchvision.ops import boxes as box_ops
 
 from .losses import evidential_regression_loss
 
 EPS = 1e-6
+#: largest head output fed to exp (evidence ≤ e^10 ≈ 22 000; keeps float16 exports finite)
+EXP_CLAMP = 10.0
 
 
 class _ReviveReLU(torch.autograd.Function):
@@ -81,7 +97,8 @@ class SemanticHead(nn.Module):
         num_classes: K.
         mode: ``"evidential"`` (ReLU output) or ``"softmax"`` (logits).
         convs_per_level: 3×3 conv blocks per level.
-        revive_slope: see :func:`evidence_relu` (training mode only).
+        revive_slope: see :func:`evidence_relu` (training mode only; ``relu`` evidence).
+        evidence: ``"relu"`` or ``"exp"`` (see module doc).
     """
 
     def __init__(
@@ -93,11 +110,15 @@ class SemanticHead(nn.Module):
         mode: str = "evidential",
         convs_per_level: int = 1,
         revive_slope: float = 0.0,
+        evidence: str = "relu",
     ):
         super().__init__()
         if mode not in ("evidential", "softmax"):
             raise ValueError(f"semantic head: unknown mode {mode!r}")
+        if evidence not in ("relu", "exp"):
+            raise ValueError(f"semantic head: unknown evidence activation {evidence!r}")
         self.mode = mode
+        self.evidence = evidence
         self.revive_slope = float(revive_slope)
 
         def block(cin: int, cout: int) -> nn.Sequential:
@@ -127,6 +148,8 @@ class SemanticHead(nn.Module):
         out = F.interpolate(out, size=image_size, mode="bilinear", align_corners=False)
         if self.mode != "evidential":
             return out
+        if self.evidence == "exp":
+            return torch.exp(out.clamp(max=EXP_CLAMP))
         return evidence_relu(out, self.revive_slope if self.training else 0.0)
 
 
@@ -177,20 +200,56 @@ def nig_box_loss(
     return evidential_regression_loss(y, gamma, nu, alpha, beta, lambda_det=lam, reduction="sum") / positive.numel()
 
 
+class EdgeBoxCoder(BoxCoder):
+    """Box edges as offsets from the proposal's edges over its extent (``roi.box_coding =
+    "edges"``): t = (w0·(x1 − p_x1)/p_w, w1·(y1 − p_y1)/p_h, w2·(x2 − p_x2)/p_w,
+    w3·(y2 − p_y2)/p_h) with ``weights`` (w0, w1, w2, w3). Same interface as torchvision's
+    ``BoxCoder`` (``encode`` of per-image lists, ``decode_single``)."""
+
+    def encode_single(self, reference_boxes: Tensor, proposals: Tensor) -> Tensor:
+        """(N,4) encoded targets of the (N,4) ground-truth ``reference_boxes`` for (N,4) proposals."""
+        w = torch.as_tensor(self.weights, dtype=reference_boxes.dtype, device=reference_boxes.device)
+        extent = _extents(proposals)
+        return w * (reference_boxes - proposals) / extent
+
+    def decode_single(self, rel_codes: Tensor, boxes: Tensor) -> Tensor:
+        """(N,4) boxes from (N,4) codes relative to (N,4) proposals ``boxes``."""
+        boxes = boxes.to(rel_codes.dtype)
+        w = torch.as_tensor(self.weights, dtype=rel_codes.dtype, device=rel_codes.device)
+        return boxes + rel_codes[:, :4] / w * _extents(boxes)
+
+
+def _extents(boxes: Tensor) -> Tensor:
+    """(N,4) → (N,4) (w, h, w, h) of x1y1x2y2 boxes."""
+    w = boxes[:, 2] - boxes[:, 0]
+    h = boxes[:, 3] - boxes[:, 1]
+    return torch.stack((w, h, w, h), dim=1)
+
+
 def nig_pixel_variances(
     nig: tuple[Tensor, Tensor, Tensor, Tensor], proposals: Tensor, weights: tuple[float, float, float, float],
-    clip: float,
+    clip: float, coding: str = "center",
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Decode γ and propagate the NIG variances to pixel units (first order, see module doc).
+    """Decode γ and propagate the NIG variances to pixel units (see module doc).
 
     Args:
-        nig: (γ, υ, α, β), each (R,4), in BoxCoder-encoded space.
+        nig: (γ, υ, α, β), each (R,4), in the encoded space of ``coding``.
         proposals: (R,4) proposal boxes (x1, y1, x2, y2).
-        weights: BoxCoder weights (wx, wy, ww, wh).
-        clip: BoxCoder's ``bbox_xform_clip`` for dw, dh.
+        weights: coder weights ((wx, wy, ww, wh) for ``center``, one per edge for ``edges``).
+        clip: BoxCoder's ``bbox_xform_clip`` for dw, dh (``center``).
+        coding: ``"center"`` (first order, x1/x2 share one variance) or ``"edges"`` (exact).
     Returns: boxes (R,4), aleatoric (R,4) and epistemic (R,4) variances in px².
     """
     gamma, nu, alpha, beta = nig
+    aleatoric = beta / (alpha - 1.0)
+    epistemic = aleatoric / nu
+    if coding == "edges":
+        scale = (_extents(proposals) / torch.as_tensor(weights, dtype=proposals.dtype,
+                                                       device=proposals.device)) ** 2
+        boxes = EdgeBoxCoder(weights).decode_single(gamma, proposals)
+        return boxes, scale * aleatoric, scale * epistemic
+    if coding != "center":
+        raise ValueError(f"nig_pixel_variances: unknown box coding {coding!r}")
     wx, wy, ww, wh = weights
     w = proposals[:, 2] - proposals[:, 0]
     h = proposals[:, 3] - proposals[:, 1]
@@ -209,23 +268,27 @@ def nig_pixel_variances(
         vy = (h / wy) ** 2 * var[:, 1] + (0.5 * ph / wh) ** 2 * var[:, 3]
         return torch.stack((vx, vy, vx, vy), dim=1)
 
-    aleatoric = beta / (alpha - 1.0)
-    epistemic = aleatoric / nu
     return boxes, to_pixels(aleatoric), to_pixels(epistemic)
 
 
 class EvidentialRoIHeads(RoIHeads):
     """torchvision ``RoIHeads`` whose box predictor is a :class:`NIGBoxPredictor`.
 
-    Takes torchvision's constructor arguments, plus ``nig_lambda``. Only the box branch is used
+    Takes torchvision's constructor arguments, plus ``nig_lambda`` and ``box_coding`` (``"center"``:
+    torchvision's ``BoxCoder``; ``"edges"``: :class:`EdgeBoxCoder`). Only the box branch is used
     (no masks or keypoints). Training returns ``{"loss_classifier", "loss_box_nig"}``; eval returns
     per image ``{"boxes" (N,4), "scores" (N,), "labels" (N,), "var_aleatoric" (N,4),
     "var_epistemic" (N,4)}``.
     """
 
-    def __init__(self, *args, nig_lambda: float = 0.04, **kwargs):
+    def __init__(self, *args, nig_lambda: float = 0.04, box_coding: str = "center", **kwargs):
         super().__init__(*args, **kwargs)
         self.nig_lambda = nig_lambda
+        if box_coding not in ("center", "edges"):
+            raise ValueError(f"EvidentialRoIHeads: unknown box coding {box_coding!r}")
+        self.box_coding = box_coding
+        if box_coding == "edges":
+            self.box_coder = EdgeBoxCoder(self.box_coder.weights, self.box_coder.bbox_xform_clip)
 
     def forward(  # type: ignore[override]
         self,
@@ -271,7 +334,8 @@ class EvidentialRoIHeads(RoIHeads):
         """
         counts = [len(p) for p in proposals]
         boxes, var_a, var_e = nig_pixel_variances(
-            nig, torch.cat(proposals, dim=0), self.box_coder.weights, self.box_coder.bbox_xform_clip
+            nig, torch.cat(proposals, dim=0), self.box_coder.weights, self.box_coder.bbox_xform_clip,
+            self.box_coding,
         )
         probs = F.softmax(class_logits, dim=-1)
         fg_scores, fg_labels = probs[:, 1:].max(dim=1)

@@ -119,15 +119,20 @@ def evidential_classification_loss(
     return loss, parts
 
 
-def kl_annealing(iteration: float, iterations_per_epoch: float) -> float:
-    """KL weight λ_s = min(1, t / 4), t = iteration / iterations_per_epoch (epochs done).
+def kl_annealing(iteration: float, iterations_per_epoch: float, epochs: float = 4.0) -> float:
+    """KL weight λ_s = min(1, t / epochs), t = iteration / iterations_per_epoch (epochs done).
 
-    Reaches 1 after four epochs. Raises ValueError for iterations_per_epoch ≤ 0.
+    The paper's ``epochs`` = 4: λ reaches 1 after four epochs. Raises ValueError for
+    iterations_per_epoch ≤ 0 or epochs < 0 (0: λ = 1 from the start).
     """
     if iterations_per_epoch <= 0:
         raise ValueError("iterations_per_epoch must be > 0")
+    if epochs < 0:
+        raise ValueError("epochs must be >= 0")
+    if epochs == 0:
+        return 1.0
     t = float(iteration) / float(iterations_per_epoch)
-    return float(min(1.0, max(0.0, t / 4.0)))
+    return float(min(1.0, max(0.0, t / epochs)))
 
 
 def nig_parameters(raw: Tensor, eps: float = 1e-6) -> tuple[Tensor, Tensor, Tensor, Tensor]:

@@ -74,6 +74,7 @@ class EvidentialMultiTaskNet(nn.Module):
         self.semantic_head = SemanticHead(
             c, len(LEVEL_NAMES), cfg.semantic.channels, cfg.semantic.num_classes,
             cfg.semantic.mode, cfg.semantic.convs_per_level, cfg.semantic.revive_slope,
+            cfg.semantic.evidence,
         )
 
         r = cfg.rpn
@@ -107,6 +108,7 @@ class EvidentialMultiTaskNet(nn.Module):
             nms_thresh=o.nms_thresh,
             detections_per_img=o.detections_per_img,
             nig_lambda=o.nig_lambda,
+            box_coding=o.box_coding,
         )
 
     # ------------------------------------------------------------------ helpers

@@ -362,7 +362,7 @@ def train(
             for images, targets in bar:
                 images = images.to(device, non_blocking=True).contiguous(memory_format=memory_format)
                 targets = _to_device(targets, device)
-                lam = kl_annealing(iteration, iters_per_epoch)
+                lam = tc.kl_max * kl_annealing(iteration, iters_per_epoch, tc.kl_epochs)
                 for group in opt.param_groups:
                     group["lr"] = learning_rate(tc, iteration, total_iters)
                 with torch.autocast(device.type, dtype=amp_dtype, enabled=use_amp):

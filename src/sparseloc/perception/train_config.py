@@ -27,6 +27,8 @@ class TrainConfig:
     val_batch_size: int = 4
     warmup_iters: int = 200   # linear learning-rate warm-up from lr/100 (optimizer steps)
     schedule: str = "cosine"  # "cosine" (decay to 0 at the last epoch) or "constant"
+    kl_epochs: float = 4.0    # the semantic KL weight grows linearly to kl_max over this many epochs
+    kl_max: float = 1.0       # (the paper: λ_s = min(1, t/4))
 
 
 def load_train_config(preset: str | Path) -> TrainConfig:
@@ -48,7 +50,7 @@ def train_config_from(values: Mapping[str, Any] | TrainConfig | None, source=Non
         raise InputError(source, f"unknown key(s) {sorted(unknown)} in [train] (known: {sorted(known)})")
     tc = TrainConfig(**values)
     if (tc.epochs < 1 or tc.batch_size < 1 or tc.lr <= 0 or tc.weight_decay < 0 or tc.val_batch_size < 1
-            or tc.warmup_iters < 0 or tc.schedule not in ("cosine", "constant")):
+            or tc.warmup_iters < 0 or tc.kl_epochs < 0 or tc.kl_max < 0 or tc.schedule not in ("cosine", "constant")):
         raise InputError(source, f"bad [train] values: {tc}")
     return tc
 

@@ -1,0 +1,73 @@
+"""Short training probes behind docs/perception.md (run from the repository root).
+
+  python docs/scripts/perception_probes.py evidence DATA OUT   # raw calibration: ReLU vs exp evidence, KL on/off
+
+DATA: `sparseloc simulate perception --out DATA --images 2000 --seed 5 --images-per-city 50`.
+Each variant trains the `cpu_lite` preset (ImageNet-pretrained Lite0) at 320x180 on the first
+``--images`` images of each split for ``--epochs`` epochs, the KL weight reaching its maximum
+after half an epoch, and prints the validation row of its last epoch (ECE before any
+recalibration) with the evidence scale the post-hoc fit then chose (1 = calibrated as trained).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+
+import torch
+
+from sparseloc.perception.checkpoint import load_checkpoint_dict
+from sparseloc.perception.config import load_config, override
+from sparseloc.perception.train import train
+from sparseloc.perception.train_config import load_train_config
+from sparseloc.threads import set_threads
+
+#: name → (evidence activation, KL maximum)
+EVIDENCE_VARIANTS = {
+    "relu_kl1": ("relu", 1.0),
+    "exp_kl1": ("exp", 1.0),
+    "relu_kl0": ("relu", 0.0),
+}
+
+
+def evidence(args) -> None:
+    base = load_config("cpu_lite")
+    tc = load_train_config("cpu_lite")
+    rows = {}
+    for name in args.variants:
+        act, kl_max = EVIDENCE_VARIANTS[name]
+        cfg = override(base, {"input.height": 180, "input.width": 320, "semantic.evidence": act})
+        run = Path(args.out) / name
+        train(args.data, cfg, run, epochs=args.epochs, seed=0, max_images=args.images, progress=False,
+              train_config={**tc.__dict__, "epochs": args.epochs, "kl_epochs": 0.5, "kl_max": kl_max,
+                            "warmup_iters": 20, "num_workers": 0})
+        with open(run / "metrics.csv") as f:
+            last = list(csv.DictReader(f))[-1]
+        rc = load_checkpoint_dict(run / "checkpoint.pt", map_location="cpu").get("recalibration") or {}
+        rows[name] = {"miou": round(float(last["val_miou"]), 3), "ap50": round(float(last["val_ap50"]), 3),
+                      "ece_raw": round(float(last["val_ece"]), 4),
+                      "evidence_scale": rc.get("evidence_scale"), "seconds": round(float(last["seconds"]))}
+        print(name, json.dumps(rows[name]), flush=True)
+    print(json.dumps(rows))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    e = sub.add_parser("evidence")
+    e.add_argument("data")
+    e.add_argument("out")
+    e.add_argument("--images", type=int, default=320)
+    e.add_argument("--epochs", type=int, default=2)
+    e.add_argument("--variants", nargs="+", default=list(EVIDENCE_VARIANTS), choices=list(EVIDENCE_VARIANTS))
+    e.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    set_threads(args.threads)
+    torch.manual_seed(0)
+    {"evidence": evidence}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    main()
