@@ -14,6 +14,14 @@ trained network usually keeps far fewer.
 
 Usage: python benchmarks/bench_perception.py [--threads 1] [--quick] [--iters 10]
        [--paper-iters 2] [--presets cpu,paper] [--device auto|cpu|cuda]
+       python benchmarks/bench_perception.py --json [--iters 10] [--paper-iters 2]
+
+``--json`` prints one line, ``{"cpu": {"threads_1": {"fps", "ms_per_frame"}, "threads_2": {…},
+"peak_rss_mb", "weights", "input"}, "paper": {…}}``: frames/s of the whole ``predict`` pass, one
+640x360 frame per call, on CPU at one and at two threads; each preset runs in its own process,
+so ``peak_rss_mb`` is that preset's alone. ``cpu`` runs the shipped weights
+(``sparseloc.perception.DEFAULT_CHECKPOINT``, so the box count is a trained network's), ``paper``
+random weights (none is shipped).
 """
 
 from __future__ import annotations
@@ -39,6 +47,8 @@ def parse_args() -> argparse.Namespace:
     ap.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                     help="auto: CPU, then CUDA when available")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", action="store_true", help="one JSON line: frames/s at 1 and 2 threads, peak RSS")
+    ap.add_argument("--child", help=argparse.SUPPRESS)   # --json: measure this preset in this process
     args = ap.parse_args()
     if args.quick:
         args.iters, args.paper_iters = 3, 1
@@ -47,6 +57,10 @@ def parse_args() -> argparse.Namespace:
 
 def main() -> None:
     args = parse_args()
+    if args.json:
+        return json_report(args)
+    if args.child:
+        return child_report(args)
     os.environ["OMP_NUM_THREADS"] = str(args.threads)  # before torch is imported
 
     import cv2
@@ -169,6 +183,58 @@ def time_predict(net, images, iters: int, warmup: int, device: str, dtype, fwd: 
         forwards.append(fwd.total)
         boxes += [len(o.detections) for o in out]
     return float(np.median(calls)), float(np.median(forwards)), float(np.mean(boxes))
+
+
+def json_report(args) -> None:
+    """One child process per preset (its own peak RSS), merged into one JSON line."""
+    import json
+    import subprocess
+
+    out = {}
+    for name in [p.strip() for p in args.presets.split(",") if p.strip()]:
+        cmd = [sys.executable, __file__, "--child", name, "--iters", str(args.iters),
+               "--paper-iters", str(args.paper_iters), "--warmup", str(args.warmup), "--seed", str(args.seed)]
+        run = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "2"})
+        if run.returncode != 0:
+            out[name] = {"error": run.stderr.strip().splitlines()[-1] if run.stderr.strip() else "failed"}
+            continue
+        out[name] = json.loads(run.stdout.strip().splitlines()[-1])
+    print(json.dumps(out))
+
+
+def child_report(args) -> None:
+    import json
+
+    import cv2
+    import numpy as np
+    import torch
+
+    from sparseloc.perception import DEFAULT_CHECKPOINT
+    from sparseloc.perception.config import load_config
+    from sparseloc.perception.inference import Perception
+    from sparseloc.perception.model import EvidentialMultiTaskNet
+
+    name = args.child
+    if name == "cpu":
+        net, weights = Perception.from_checkpoint(DEFAULT_CHECKPOINT, batch_size=1), "shipped"
+    else:
+        torch.manual_seed(args.seed)
+        net, weights = Perception(EvidentialMultiTaskNet(load_config(name)), batch_size=1), "random"
+    rng = np.random.default_rng(args.seed)
+    h, w = CAMERA_HW
+    frame = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    fwd = ForwardTimer(net.model, "cpu")
+    iters = args.iters if name == "cpu" else args.paper_iters
+    res = {"weights": weights, "input": f"{net.cfg.input.width}x{net.cfg.input.height}",
+           "backbone": net.cfg.backbone.name}
+    for n in (1, 2):
+        torch.set_num_threads(n)
+        cv2.setNumThreads(n)
+        t, _, _ = time_predict(net, [frame], iters, args.warmup, "cpu", None, fwd)
+        res[f"threads_{n}"] = {"fps": round(1.0 / t, 2), "ms_per_frame": round(t * 1e3, 1)}
+    fwd.remove()
+    res["peak_rss_mb"] = round(peak_rss_mib(), 1)
+    print(json.dumps(res))
 
 
 def peak_rss_mib() -> float:

@@ -22,6 +22,7 @@ from conftest import tiny_network
 
 H, W = 96, 128
 TINY = tiny_network(H, W)
+B0 = {"backbone.name": "efficientnet_b0"}   # torchvision's trunk (local weights, stochastic depth)
 LOSS_KEYS = {"loss_objectness", "loss_rpn_box_reg", "loss_classifier", "loss_box_nig"}
 
 
@@ -66,7 +67,7 @@ def test_train_mode_losses_finite_and_gradients_reach_backbone(model):
     assert evidence.shape == (2, 3, H, W) and (evidence >= 0).all()
     assert all(torch.isfinite(v) and v.ndim == 0 for v in losses.values())
     (sum(losses.values()) + evidence.mean()).backward()
-    stem = model.backbone.trunk.body[0][0].weight.grad
+    stem = next(model.backbone.trunk.parameters()).grad   # the stem convolution
     assert stem is not None and stem.abs().sum() > 0
     nig = model.roi_heads.box_predictor
     for layer in (nig.gamma, nig.nu, nig.alpha, nig.beta):
@@ -150,7 +151,11 @@ def test_determinism_with_fixed_seed():
 
 def test_presets_load_and_build():
     cpu, paper = load_config("cpu"), load_config(CONFIG_DIR / "paper.toml")
-    assert (cpu.name, cpu.backbone.name, cpu.input.height, cpu.input.width) == ("cpu", "efficientnet_b0", 288, 512)
+    assert (cpu.name, cpu.backbone.name, cpu.input.height, cpu.input.width) == ("cpu", "efficientnet_lite0", 360, 640)
+    assert (cpu.semantic.evidence, cpu.roi.box_coding) == ("exp", "edges")
+    b0 = load_config("cpu_b0")   # the former network: B0 from random weights, torchvision's box coding
+    assert (b0.backbone.name, b0.backbone.weights, b0.semantic.evidence, b0.roi.box_coding) == (
+        "efficientnet_b0", None, "relu", "center")
     assert (paper.name, paper.backbone.name, paper.input.height, paper.input.width) == (
         "paper", "efficientnet_b3", 720, 1280,
     )
@@ -177,25 +182,25 @@ def test_config_errors_name_the_file(tmp_path: Path):
 def test_local_weights_missing_mismatched_and_valid(tmp_path: Path):
     missing = tmp_path / "absent.pth"
     with pytest.raises(InputError, match="absent.pth.*not found"):
-        build(**{"backbone.weights": str(missing)})
+        build(**B0, **{"backbone.weights": str(missing)})
 
     torch.manual_seed(11)
     b1 = torchvision.models.efficientnet_b1(weights=None)
     wrong = tmp_path / "b1.pth"
     torch.save(b1.state_dict(), wrong)
     with pytest.raises(InputError, match="b1.pth.*do not match"):
-        build(**{"backbone.weights": str(wrong)})
+        build(**B0, **{"backbone.weights": str(wrong)})
 
     junk = tmp_path / "junk.pth"
     junk.write_bytes(b"not a checkpoint")
     with pytest.raises(InputError, match="junk.pth"):
-        build(**{"backbone.weights": str(junk)})
+        build(**B0, **{"backbone.weights": str(junk)})
 
     torch.manual_seed(12)
     b0 = torchvision.models.efficientnet_b0(weights=None)
     good = tmp_path / "b0.pth"
     torch.save(b0.state_dict(), good)
-    net = build(**{"backbone.weights": str(good)})
+    net = build(**B0, **{"backbone.weights": str(good)})
     assert torch.equal(net.backbone.trunk.body[0][0].weight, b0.features[0][0].weight)
     assert torch.equal(net.backbone.trunk.body[7][0].block[0][0].weight, b0.features[7][0].block[0][0].weight)
 
@@ -247,7 +252,8 @@ def test_evidence_relu_revives_only_upward_and_keeps_the_relu_forward():
 
 def test_revive_slope_changes_training_gradients_only():
     images, targets = make_batch(3)
-    a, b = build(4, **{"semantic.revive_slope": 0.0}), build(4, **{"semantic.revive_slope": 1.0})
+    relu = {"semantic.evidence": "relu"}   # the revive gradient belongs to the ReLU evidence
+    a, b = build(4, **relu, **{"semantic.revive_slope": 0.0}), build(4, **relu, **{"semantic.revive_slope": 1.0})
     a.eval(), b.eval()
     with torch.no_grad():
         ea, eb = a(images)[0]["evidence"], b(images)[0]["evidence"]
@@ -270,7 +276,7 @@ def test_stochastic_depth_reaches_the_trunk_and_only_trains():
 
     images, _ = make_batch(4)
     for p in (0.0, 0.3):
-        m = build(5, **{"backbone.stochastic_depth": p})
+        m = build(5, **B0, **{"backbone.stochastic_depth": p})
         probs = [s.p for s in m.backbone.trunk.body.modules() if isinstance(s, StochasticDepth)]
         n = len(probs)                                 # torchvision: p · (block index) / blocks
         assert n > 10 and max(probs) == pytest.approx(p * (n - 1) / n)
@@ -278,7 +284,7 @@ def test_stochastic_depth_reaches_the_trunk_and_only_trains():
         with torch.no_grad():
             e1, e2 = m(images)[0]["evidence"], m(images)[0]["evidence"]
         torch.testing.assert_close(e1, e2)             # eval: no block is dropped
-    a, b = build(5, **{"backbone.stochastic_depth": 0.0}), build(5, **{"backbone.stochastic_depth": 0.5})
+    a, b = build(5, **B0, **{"backbone.stochastic_depth": 0.0}), build(5, **B0, **{"backbone.stochastic_depth": 0.5})
     assert set(a.state_dict()) == set(b.state_dict())  # the same weights file either way
     b.train()
     torch.manual_seed(0)
