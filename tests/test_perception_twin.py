@@ -53,3 +53,10 @@ def test_export_is_half_size_and_predicts_the_same(trained):
     b = Perception.from_checkpoint(res["checkpoint"]).predict([img])[0]
     assert np.abs(a.probs - b.probs).max() < 2e-2
     assert res["bytes"] < 0.6 * ckpt.stat().st_size
+
+
+def test_export_ships_under_the_given_preset_name(trained):
+    data, ckpt, base = trained
+    before = Perception.from_checkpoint(ckpt).cfg.name
+    shipped = export_checkpoint(ckpt, base / "named.pt", name="cpu")["checkpoint"]
+    assert before != "cpu" and Perception.from_checkpoint(shipped).cfg.name == "cpu"

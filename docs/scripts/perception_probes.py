@@ -1,12 +1,18 @@
 """Short training probes behind docs/perception.md (run from the repository root).
 
   python docs/scripts/perception_probes.py evidence DATA OUT   # raw calibration: ReLU vs exp evidence, KL on/off
+  python docs/scripts/perception_probes.py tuning d11 d12 --checkpoint CKPT [--starts 0 1]
+      # the D+ and D pose graphs with a network on the tuning drives, several starts each
 
 DATA: `sparseloc simulate perception --out DATA --images 2000 --seed 5 --images-per-city 50`.
 Each variant trains the `cpu` preset (ImageNet-pretrained Lite0) at 320x180 on the first
 ``--images`` images of each split for ``--epochs`` epochs, the KL weight reaching its maximum
 after half an epoch, and prints the validation row of its last epoch (ECE before any
 recalibration) with the evidence scale the post-hoc fit then chose (1 = calibrated as trained).
+
+Tuning drives: `sparseloc simulate drive --seed 11|12 --length-km 1.2 --out d11|d12`. ``tuning``
+runs the network once per frame and the D+ / D localizers from each start (``seed`` of the
+initial-pose noise and of the emulated odometry).
 """
 
 from __future__ import annotations
@@ -53,6 +59,36 @@ def evidence(args) -> None:
     print(json.dumps(rows))
 
 
+def tuning(args) -> None:
+    from sparseloc.backend.localizer import LocalizerConfig
+    from sparseloc.datasets import read_lyft_sequence
+    from sparseloc.maps import MapIndex, read_map
+    from sparseloc.run import NetworkPerception, localize_sequence_multi
+
+    net = NetworkPerception(args.checkpoint)
+    out = {}
+    for drive in args.drives:
+        seq = read_lyft_sequence(drive)
+        hd, _ = read_map(seq.map_path, None, seq.map_origin)
+        index = MapIndex(hd)
+        cache: dict[int, object] = {}
+
+        def perceive(k, path):
+            if k not in cache:
+                cache[k] = net(k, path)
+            return cache[k]
+
+        for start in args.starts:
+            res = localize_sequence_multi(seq, hd, perceive, {c: LocalizerConfig(costmap=c) for c in ("d+", "d")},
+                                          seed=start, index=index, progress=False)
+            for c, r in res.items():
+                row = {"mae_lat": round(r.metrics["mae"]["lat"], 3), "mae_lon": round(r.metrics["mae"]["lon"], 3),
+                       "mae_yaw_deg": round(r.metrics["mae"]["yaw"], 3), "max_lat": round(r.metrics["max_lat"], 2)}
+                out[f"{Path(drive).name} start {start} {c}"] = row
+                print(Path(drive).name, start, c, json.dumps(row), flush=True)
+    print(json.dumps(out))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -63,10 +99,15 @@ def main() -> None:
     e.add_argument("--epochs", type=int, default=2)
     e.add_argument("--variants", nargs="+", default=list(EVIDENCE_VARIANTS), choices=list(EVIDENCE_VARIANTS))
     e.add_argument("--threads", type=int, default=2)
+    t = sub.add_parser("tuning")
+    t.add_argument("drives", nargs="+")
+    t.add_argument("--checkpoint", required=True)
+    t.add_argument("--starts", type=int, nargs="+", default=[0, 1])
+    t.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     set_threads(args.threads)
     torch.manual_seed(0)
-    {"evidence": evidence}[args.cmd](args)
+    {"evidence": evidence, "tuning": tuning}[args.cmd](args)
 
 
 if __name__ == "__main__":

@@ -46,13 +46,17 @@ def load_checkpoint_dict(path: str | Path, map_location: Any = "cpu") -> dict:
     return state
 
 
-def export_checkpoint(src: str | Path, dst: str | Path, half: bool = True) -> dict[str, Any]:
-    """A checkpoint to ship: weights only (no optimizer state), float16 when ``half``.
+def export_checkpoint(src: str | Path, dst: str | Path, half: bool = True,
+                      name: str | None = None) -> dict[str, Any]:
+    """A checkpoint to ship: weights only (no optimizer state), float16 when ``half``; ``name``
+    replaces the preset name in its config (the name it ships under).
 
     Loading casts the weights back to float32, so predictions differ from the source's only by
     float16 rounding of the weights. Returns ``{"checkpoint", "bytes"}``.
     """
     state = load_checkpoint_dict(src)
+    if name:
+        state["config"] = {**state["config"], "name": str(name)}
     sd = state["model"]
     if half:
         sd = {k: (v.half() if v.is_floating_point() else v) for k, v in sd.items()}
