@@ -12,6 +12,7 @@ $(STAMP): pyproject.toml Makefile
 	$(PY) -m pip install --disable-pip-version-check -q torch==2.14.1 torchvision==0.29.1
 	$(PY) -m pip install --disable-pip-version-check -q -e '.[test]'
 	$(PY) -m pip install --disable-pip-version-check -q --no-deps lyft-dataset-sdk==0.0.8
+	$(PY) -m pip install --disable-pip-version-check -q --no-deps l5kit==1.5.0
 	@touch $(STAMP)
 
 install: $(STAMP)

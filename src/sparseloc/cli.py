@@ -132,33 +132,36 @@ def main() -> None:
 
 
 @main.command("map-info")
-@click.argument("map_path", metavar="MAP.osm")
+@click.argument("map_path", metavar="MAP")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object.")
 @origin_option
 @threads_option
 def map_info(map_path: str, as_json: bool, origin) -> None:
-    """Summarise a Lanelet2 map: lanelets, road lanelets, visible lane-border length by kind
-    (solid, dashed, double, curb, road_border, barrier), traffic lights and extent.
+    """Summarise a map: lanelets (lanes), road lanelets, visible lane-border length by kind
+    (solid, dashed, double, curb, road_border, barrier, unknown), traffic lights and extent.
 
-    Lane borders are the physically visible bounds of road lanelets (virtual lines are left out).
+    MAP is a Lanelet2 .osm, a Lyft Level 5 semantic_map.pb or an Argoverse 2
+    log_map_archive_*.json (told apart by content, else extension). Lane borders are the
+    physically visible bounds of road lanelets (virtual lines are left out).
     With --json the keys are: lanelets, road_lanelets, lane_border_km (by kind),
     lane_border_km_total, traffic_lights, extent_m (min/max/size in metres), origin.
     """
-    from .maps import format_summary, map_summary
+    from .maps import format_summary, map_format, map_summary
 
     hd = read_map_for(map_path, origin)
     summary = map_summary(hd)
     if as_json:
         click.echo(json.dumps(summary, indent=2))
     else:
-        click.echo(format_summary(map_path, summary))
+        click.echo(format_summary(map_path, summary, map_format(map_path)))
 
 
 @main.command("localize")
 @click.option("--sequence", "sequence", required=True, metavar="DIR",
               help="A drive in the Lyft Level 5 format (simulated, or real with --map).")
-@click.option("--map", "map_path", default=None, metavar="MAP.osm",
-              help="Lanelet2 map (default: the sequence's own map.osm).")
+@click.option("--map", "map_path", default=None, metavar="MAP",
+              help="The map: Lanelet2 .osm, Lyft semantic_map.pb or Argoverse 2 log_map_archive_*.json "
+                   "(default: the sequence's own map.osm).")
 @origin_option
 @click.option("--oracle", is_flag=True, help="Perception from the simulator's ground truth (degraded like a network).")
 @click.option("--checkpoint", default=None, metavar="CKPT",
@@ -406,7 +409,7 @@ def recalibrate_cmd(checkpoint, data_dir, split, out, max_images, bins) -> None:
 
 @main.group()
 def simulate() -> None:
-    """The proving ground: simulated cities (or a real Lanelet2 map), drives, odometry and
+    """The proving ground: simulated cities (or a real map), drives, odometry and
     camera frames, written in the real formats a user brings (Lanelet2, Lyft Level 5,
     BDD100K)."""
 
@@ -415,17 +418,23 @@ def simulate() -> None:
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder to write (new or empty).")
 @click.option("--seed", default=0, show_default=True, help="Seed of the city, route, odometry noise and rendering.")
 @click.option("--length-km", default=2.6, show_default=True, help="Length of the drive.")
-@click.option("--map", "map_path", default=None, metavar="MAP.osm",
-              help="Drive a real Lanelet2 map (dressed with buildings, trees, lights) instead of a generated city.")
+@click.option("--map", "map_path", default=None, metavar="MAP",
+              help="Drive a real map (Lanelet2 .osm, Lyft semantic_map.pb or Argoverse 2 log_map_archive_*.json; "
+                   "dressed with buildings, trees, lights) instead of a generated city.")
+@click.option("--map-format", type=click.Choice(["lanelet2", "lyft"], case_sensitive=False), default="lanelet2",
+              show_default=True, help="lyft: also write the map as OUT/semantic_map.pb (+ OUT/meta.json), and "
+                                      "drive the map as that file holds it (centimetre grid).")
 @origin_option
 @click.option("--fps", default=5.0, show_default=True, help="Camera frames per second (at most 30).")
 @click.option("--overwrite", is_flag=True, help="Replace an earlier simulation in --out.")
 @threads_option
-def simulate_drive_cmd(out, seed, length_km, map_path, origin, fps, overwrite) -> None:
+def simulate_drive_cmd(out, seed, length_km, map_path, map_format, origin, fps, overwrite) -> None:
     """Simulate a drive and write it as a Lyft Level 5 perception-format dataset.
 
     \b
     OUT/map.osm              the Lanelet2 map (what is painted is what is mapped)
+    OUT/semantic_map.pb      with --map-format lyft: the same map as a Lyft Level 5 semantic map,
+    OUT/meta.json              and its world_to_ecef (l5kit's dataset meta)
     OUT/data/*.json          Lyft tables: scenes of ~25 s, samples, CAM_FRONT, ego poses, calibration
     OUT/images/*.jpeg        the camera frames
     OUT/odometry.txt         wheel odometry (velocity motion model, 1.5 % scale drift by default)
@@ -436,7 +445,8 @@ def simulate_drive_cmd(out, seed, length_km, map_path, origin, fps, overwrite) -
 
     checked_out(out)
     m = simulate_drive_dataset(out, seed=seed, length_km=length_km, map_path=map_path, fps=fps,
-                               overwrite=overwrite, origin=origin, note=lambda line: click.echo(line, err=True))
+                               overwrite=overwrite, origin=origin, map_format=map_format.lower(),
+                               note=lambda line: click.echo(line, err=True))
     click.echo(f"wrote {m['frames']} frames, {m['length_km']:.2f} km, {m['duration_s']:.0f} s of "
                f"driving in {m['world']} to {out}")
 
@@ -571,13 +581,15 @@ def softmax_twin_cmd(checkpoint, data_dir, out, iterations, seed) -> None:
 @click.argument("src", metavar="CKPT")
 @click.argument("dst", metavar="OUT.pt")
 @click.option("--fp32", is_flag=True, help="Keep float32 weights (default: float16, half the size).")
+@click.option("--name", default=None, metavar="PRESET",
+              help="Preset name the network ships under (default: the one it was trained with).")
 @threads_option
-def export_checkpoint_cmd(src, dst, fp32) -> None:
+def export_checkpoint_cmd(src, dst, fp32, name) -> None:
     """Strip a training checkpoint to what inference needs (weights, config), float16 by default."""
     from .perception.checkpoint import export_checkpoint
 
     checked_out(dst, "OUT.pt", file=True)
-    r = export_checkpoint(src, dst, half=not fp32)
+    r = export_checkpoint(src, dst, half=not fp32, name=name)
     click.echo(f"{r['checkpoint']}: {r['bytes'] / 2**20:.1f} MiB")
 
 

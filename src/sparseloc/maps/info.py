@@ -28,11 +28,17 @@ def map_summary(hd: HdMap) -> dict:
     }
 
 
-def format_summary(name: str, s: dict) -> str:
-    """The summary as lines for a person."""
+FORMAT_NAMES = {"lanelet2": "Lanelet2 (OSM)", "lyft": "Lyft Level 5 semantic map (protobuf)",
+                "av2": "Argoverse 2 vector map (JSON)"}
+
+
+def format_summary(name: str, s: dict, fmt: str | None = None) -> str:
+    """The summary as lines for a person (``fmt``: the file's format, one of
+    :data:`sparseloc.maps.FORMATS`, printed when given)."""
     size = s["extent_m"]["size"]
     out = [
         f"map            {name}",
+        *([f"format         {FORMAT_NAMES.get(fmt, fmt)}"] if fmt else []),
         f"origin         lat {s['origin']['lat']:.7f}  lon {s['origin']['lon']:.7f}  alt {s['origin']['alt']:.2f} m",
         f"lanelets       {s['lanelets']}  (road: {s['road_lanelets']})",
         f"traffic lights {s['traffic_lights']}",

@@ -28,8 +28,11 @@ DEFAULT_LIGHT_DEPTH = 0.3    # m, housing depth (Lanelet2 does not store it)
 
 
 def border_kind(line_type: str, subtype: str = "") -> str:
-    """Readable kind of a visible border: solid, dashed, double, curb, road_border, barrier."""
+    """Readable kind of a visible border: solid, dashed, double, curb, road_border, barrier, and
+    unknown (a marking whose style the map does not say, subtype ``unknown``)."""
     if line_type in ("line_thin", "line_thick"):
+        if subtype == "unknown":
+            return "unknown"
         if subtype in DOUBLE_SUBTYPES:
             return "double"
         return "dashed" if subtype == "dashed" else "solid"

@@ -18,6 +18,9 @@ from ..maps import HdMap
 from .world import Box3d, Curb, GroundPolygon, Marking, Terrain, Tree, World
 
 
+PATTERNS = ("solid", "dashed", "solid_solid", "solid_dashed", "dashed_solid", "dashed_dashed")
+
+
 def lanelet_polygon(hd: HdMap, lanelet_id: int) -> np.ndarray:
     """(M,2) outline of a lanelet: its left bound, then its right bound backwards."""
     ll = hd.lanelets[lanelet_id]
@@ -93,8 +96,10 @@ def dress_map(hd: HdMap, seed: int = 0, name: str = "map") -> World:
     for ls in hd.lines.values():
         wear = float(np.clip(base_wear + rng.normal(0, 0.15), 0, 0.9))
         if ls.type in ("line_thin", "line_thick"):
+            pattern = ls.subtype if ls.subtype in PATTERNS else "solid"   # e.g. a map's "unknown"
+            color = "yellow" if ls.attributes.get("color") == "yellow" else "white"
             markings.append(Marking(ls.points[:, :2].copy(), 0.12 if ls.type == "line_thin" else 0.25,
-                                    ls.subtype or "solid", "white", wear, (3.0, 6.0), ls.id))
+                                    pattern, color, wear, (3.0, 6.0), ls.id))
         elif ls.type == "stop_line":
             markings.append(Marking(ls.points[:, :2].copy(), 0.3, "stop", "white", wear, (3.0, 6.0), ls.id))
         elif ls.type == "curbstone":

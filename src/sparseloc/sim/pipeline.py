@@ -1,6 +1,6 @@
 """End-to-end simulation jobs behind ``sparseloc simulate``: a drive written as a Lyft Level 5
-dataset (plus Lanelet2 map, odometry and the simulator's ground truth), and a BDD100K-layout
-perception set from many cities.
+dataset (plus Lanelet2 map, optionally the same map as a Lyft semantic map, odometry and the
+simulator's ground truth), and a BDD100K-layout perception set from many cities.
 
 Both write into a hidden staging folder beside the target and rename it when complete, so an
 interrupted run never leaves a half-written dataset under the target name.
@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -27,6 +27,7 @@ from .city import CityConfig, generate_city
 from .dress import dress_map
 from .drive import DriveConfig, simulate_drive
 from .lanegraph import LaneGraph
+from .lyft_map import LYFT_MAP_FILE
 from .oracle import GROUNDTRUTH
 from .signals import SignalPlan
 from .traffic import Traffic
@@ -89,10 +90,13 @@ def commit_output(stage: Path, out: Path, manifest: dict) -> None:
     os.replace(stage, out)
 
 
+MAP_FORMATS = ("lanelet2", "lyft")
+
+
 def build_world(seed: int, map_path: str | Path | None = None, city: CityConfig | None = None,
                 origin=None, note=None) -> World:
-    """A generated city, or a dressed real Lanelet2 map (read about ``origin``, else by the
-    frame rule of :func:`sparseloc.maps.read_map`; ``note`` gets its line about the frame)."""
+    """A generated city, or a dressed real map of any format :func:`sparseloc.maps.read_map`
+    reads (about ``origin``, else by its frame rule; ``note`` gets its line about the frame)."""
     if map_path is None:
         return generate_city(seed, city)
     hd, _ = read_map(map_path, origin, note=note)
@@ -104,12 +108,15 @@ def simulate_drive_dataset(out: str | Path, *, seed: int = 0, length_km: float =
                            camera: CameraConfig = CameraConfig(),
                            odometry: OdometryModel = OdometryModel(),
                            city: CityConfig | None = None, overwrite: bool = False,
-                           progress: bool = True, origin=None, note=None) -> dict:
+                           progress: bool = True, origin=None, note=None,
+                           map_format: str = "lanelet2") -> dict:
     """Simulate a drive and write it as a Lyft Level 5 dataset; returns the manifest.
 
     ``origin`` (a GeoOrigin): the frame a real ``map_path`` is read about; it is stored as the
     drive's ``map_origin``, so that ``localize`` reads the map the same way. ``note`` receives
-    what the user should be told (the map's frame when it is the extent centre)."""
+    what the user should be told (the map's frame when it is the extent centre).
+    ``map_format="lyft"`` also writes ``semantic_map.pb`` (+ ``meta.json``) and drives the map as
+    read back from it (:func:`lyft_world`), so that ``map.osm`` and it are the same map."""
     from .lyft_writer import LyftWriter
     from .render import Appearance, Renderer, encode_jpeg
 
@@ -117,12 +124,16 @@ def simulate_drive_dataset(out: str | Path, *, seed: int = 0, length_km: float =
         raise InputError(None, f"--length-km must be positive, got {length_km}")
     if not (0 < fps <= 30):
         raise InputError(None, f"--fps must be in (0, 30], got {fps}")
+    if map_format not in MAP_FORMATS:
+        raise InputError(None, f"--map-format must be one of {', '.join(MAP_FORMATS)}, got {map_format!r}")
     if map_path is not None and not Path(map_path).exists():
         raise InputError(map_path, "map file not found")
     out = Path(out)
     stage = prepare_output(out, overwrite)
     try:
         world = build_world(seed, map_path, city, origin, note)
+        if map_format == "lyft":
+            world = lyft_world(world, stage / LYFT_MAP_FILE)
         graph = LaneGraph(world.map)
         signals = SignalPlan(world.map, seed=world.seed)
         try:
@@ -161,6 +172,7 @@ def simulate_drive_dataset(out: str | Path, *, seed: int = 0, length_km: float =
         steps = np.linalg.norm(np.diff(drive.poses[:, :3, 3], axis=0), axis=1)
         manifest = {
             "kind": "drive", "seed": seed, "world": world.name, "map": "map.osm",
+            **({"lyft_map": LYFT_MAP_FILE} if map_format == "lyft" else {}),
             "length_km": float(steps.sum() / 1000.0), "frames": len(drive), "fps": fps,
             "duration_s": float(drive.timestamps[-1] - drive.timestamps[0]),
             "camera": asdict(camera), "odometry_model": odometry.to_dict(),
@@ -171,6 +183,22 @@ def simulate_drive_dataset(out: str | Path, *, seed: int = 0, length_km: float =
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)
         raise
+
+
+def lyft_world(world: World, path: Path) -> World:
+    """Write the world's map as a Lyft semantic map at ``path`` (+ ``meta.json``) and return the
+    world with the map as read back from it (about the same origin): centimetre grid, Lyft's
+    divider types, its lanes' shared boundaries. Writing that map as Lanelet2 gives the same map
+    again, so a drive localized in either file sees the same borders and lights."""
+    from ..maps import read_map
+    from .lyft_map import write_lyft_semantic_map
+
+    try:
+        write_lyft_semantic_map(world.map, path)
+    except ValueError as e:
+        raise InputError(path, f"cannot write the map as a Lyft semantic map: {e}") from None
+    hd, _ = read_map(path, world.map.origin, format="lyft")
+    return replace(world, map=hd)
 
 
 # Cities of the perception sets: every intersection signalised, every approach with a second
