@@ -99,6 +99,14 @@ def threads_option(f):
              "this process may use. Give each of two jobs on one machine its share.")(run)
 
 
+def _parse_conditions(ctx, param, value):
+    """``--condition`` values → a :class:`~sparseloc.sim.conditions.WorldConditions` (InputError,
+    one line, for an unknown name or a bad value)."""
+    from .sim.conditions import parse_conditions
+
+    return parse_conditions(value)
+
+
 def read_map_for(map_path, origin=None, sequence_origin=None):
     """The map in the frame of :func:`sparseloc.maps.choose_map_frame`; says on stderr when it
     falls back to the centre of the map's extent."""
@@ -168,6 +176,12 @@ def map_info(map_path: str, as_json: bool, origin) -> None:
               help="Perception from this network checkpoint (default: the network shipped with sparseloc).")
 @click.option("--costmap", type=click.Choice(["d", "d+"], case_sensitive=False), default="d+", show_default=True,
               help="Lane-border cost map: d+ (from the uncertainty) or d (arg-max borders, Pauls et al.).")
+@click.option("--backend", type=click.Choice(["default", "paper"], case_sensitive=False), default="default",
+              show_default=True,
+              help="default: the pose graph with this implementation's measured additions (road-surface "
+                   "factor, odometry scale, occlusion filter, lights to 80 m with an innovation gate, "
+                   "border weights, Cauchy at 3 sigma, distance-only D+). paper: the pose graph as the "
+                   "paper describes it, nothing else (docs/backend.md, \"The paper configuration\").")
 @click.option("--window", default=10, show_default=True, help="Poses in the sliding window.")
 @click.option("--no-lights", is_flag=True, help="Do not use traffic lights.")
 @click.option("--no-ground", is_flag=True,
@@ -187,8 +201,8 @@ def map_info(map_path: str, as_json: bool, origin) -> None:
 @click.option("--seed", default=0, show_default=True, help="Seed of the oracle's errors and of the prior's noise.")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder for the results.")
 @threads_option
-def localize_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, window, no_lights, no_ground, yaw_bias,
-                 skip_bad_frames, no_overlap_check, seed, out) -> None:
+def localize_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, backend, window, no_lights, no_ground,
+                 yaw_bias, skip_bad_frames, no_overlap_check, seed, out) -> None:
     """Localize a drive in a sparse HD map: the main job.
 
     \b
@@ -221,7 +235,8 @@ def localize_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, window
                                                  "pass --checkpoint CKPT or --oracle")
         checkpoint = str(DEFAULT_CHECKPOINT)
     opts = LocalizeOptions(sequence, out, "oracle" if oracle else checkpoint, map_path=map_path, origin=origin,
-                           costmap=costmap, window=window, use_lights=not no_lights, ground=not no_ground,
+                           costmap=costmap, window=window, backend=backend.lower(), use_lights=not no_lights,
+                           ground=not no_ground,
                            yaw_bias=yaw_bias, skip_bad_frames=skip_bad_frames, seed=seed,
                            check_overlap=not no_overlap_check)
     try:
@@ -426,9 +441,11 @@ def simulate() -> None:
                                       "drive the map as that file holds it (centimetre grid).")
 @origin_option
 @click.option("--fps", default=5.0, show_default=True, help="Camera frames per second (at most 30).")
+@click.option("--condition", "conditions", multiple=True, metavar="NAME[=VALUE]", callback=_parse_conditions,
+              help="A harder world (repeatable; see the list below). Recorded in OUT/sparseloc_sim.json.")
 @click.option("--overwrite", is_flag=True, help="Replace an earlier simulation in --out.")
 @threads_option
-def simulate_drive_cmd(out, seed, length_km, map_path, map_format, origin, fps, overwrite) -> None:
+def simulate_drive_cmd(out, seed, length_km, map_path, map_format, origin, fps, conditions, overwrite) -> None:
     """Simulate a drive and write it as a Lyft Level 5 perception-format dataset.
 
     \b
@@ -440,15 +457,37 @@ def simulate_drive_cmd(out, seed, length_km, map_path, map_format, origin, fps, 
     OUT/odometry.txt         wheel odometry (velocity motion model, 1.5 % scale drift by default)
     OUT/groundtruth/         drivable-area labels and traffic-light boxes of every frame
     OUT/sparseloc_sim.json   what was simulated (written last: its presence means complete)
+
+    \b
+    Harder worlds, --condition NAME[=VALUE] (any number; none: the clean default world):
+      night               dark sky and scene; lit traffic lamps, car lamps and windows glow;
+                          the car's low beams light the road ahead
+      rain                darker grey light, lower contrast, rain streaks, drops on the
+                          windscreen, a wet road mirroring lamps and sky
+      low-sun             the sun 6 deg high ahead-left of the start: long shadows, glare
+      traffic=heavy       six times the cars and a queue of cars ahead hiding the borders
+      worn-paint=SHARE    that share (0-1, default 0.3) of the painted lines worn to traces
+                          (half) or gone (half); the map keeps them
+      moved-light=M       one light the drive sees lies M m off in map.osm (0-10, default 4)
+      missing-light[=N]   N lights the drive sees are missing from map.osm (default 1)
+      missing-border[=N]  N lane borders of the route are missing from map.osm (default 1)
+      shifted-border=M    one lane border of the route lies M m aside in map.osm (0-3, default 0.5)
+      weak-imu            odometry without an IMU: z, pitch, roll noise x10, a 0.1 deg/s
+                          pitch-rate bias (x, y, yaw unchanged)
+      wheel-slip=SLIP     a 2 s burst mid-drive measuring SLIP (0-2, default 0.3) too much distance
+    Map faults change only map.osm (the true map goes to OUT/groundtruth/map.osm), odometry
+    conditions only odometry.txt, the others only what the camera sees. night and rain do not
+    go with low-sun.
     """
     from .sim.pipeline import simulate_drive_dataset
 
     checked_out(out)
     m = simulate_drive_dataset(out, seed=seed, length_km=length_km, map_path=map_path, fps=fps,
                                overwrite=overwrite, origin=origin, map_format=map_format.lower(),
-                               note=lambda line: click.echo(line, err=True))
+                               conditions=conditions, note=lambda line: click.echo(line, err=True))
     click.echo(f"wrote {m['frames']} frames, {m['length_km']:.2f} km, {m['duration_s']:.0f} s of "
-               f"driving in {m['world']} to {out}")
+               f"driving in {m['world']} to {out}"
+               + (f" under {', '.join(sorted(m['conditions']))}" if m.get("conditions") else ""))
 
 
 @simulate.command("perception")

@@ -20,7 +20,7 @@ import gtsam
 import numpy as np
 from tqdm import tqdm
 
-from .backend.localizer import DEFAULT_PRIOR_SIGMA, Localizer, LocalizerConfig, localize_single_frame
+from .backend.localizer import BACKENDS, DEFAULT_PRIOR_SIGMA, Localizer, LocalizerConfig, localize_single_frame
 from .datasets import read_lyft_sequence, sequence_odometry, step_sigmas
 from .datasets.sequence import Odometry, Sequence
 from .errors import FrameError, InputError, Interrupted, LocalizationError
@@ -29,7 +29,7 @@ from .evaluation.metrics import errors_along
 from .evaluation.plots import plot_errors_along
 from .maps import GeoOrigin, MapIndex, read_map
 from .observation import PerceptionOutput
-from .sim.oracle import OraclePerception
+from .sim.oracle import GROUNDTRUTH, OraclePerception
 
 NO_MAP_WARN_FRAMES = 25       # frames in a row without a map factor before the run warns (5 s at 5 Hz)
 OVERLAP_CHECK_M = 50.0        # m of the dead-reckoned start that must lie on the map's roads
@@ -307,6 +307,17 @@ def write_results(out: Path, seq: Sequence, res: LocalizationResult, extra: dict
     return metrics
 
 
+def oracle_index(seq: Sequence, index: MapIndex, origin: GeoOrigin | None = None) -> MapIndex:
+    """The map the oracle's perception sees the painted lines of: the world's true map
+    (``groundtruth/map.osm``, which a simulated drive under map-fault conditions has beside its
+    outdated ``map.osm``), else the map being localized in."""
+    truth = Path(seq.root) / GROUNDTRUTH / "map.osm"
+    if not truth.is_file():
+        return index
+    hd, _ = read_map(truth, origin, seq.map_origin)
+    return MapIndex(hd)
+
+
 @dataclass(frozen=True)
 class LocalizeOptions:
     """What ``sparseloc localize`` is asked for (see its ``--help``).
@@ -322,6 +333,7 @@ class LocalizeOptions:
     origin: GeoOrigin | None = None
     costmap: str = "d+"
     window: int = 10
+    backend: str = "default"     # one of backend.BACKENDS: "default" or "paper" (the paper's pose graph)
     use_lights: bool = True
     ground: bool = True
     yaw_bias: bool = False
@@ -344,19 +356,23 @@ def localize_job(opts: LocalizeOptions, note: Callable[[str], None] = lambda s: 
         Interrupted: Ctrl-C / SIGTERM (the frames done are written, ``interrupted: true``).
     """
     oracle = str(opts.perception) == "oracle"
+    if opts.backend not in BACKENDS:
+        raise InputError(None, f"--backend must be one of {', '.join(BACKENDS)}, got {opts.backend!r}")
     seq = read_lyft_sequence(opts.sequence)
     mp = opts.map_path or seq.map_path
     if mp is None:
         raise InputError(opts.sequence, "no map.osm in the sequence: pass --map MAP.osm")
     hd, _ = read_map(mp, opts.origin, seq.map_origin, note=note)
     index = MapIndex(hd)
-    cfg = LocalizerConfig(window=opts.window, costmap=opts.costmap.lower(), use_lights=opts.use_lights,
-                          estimate_yaw_bias=opts.yaw_bias)
+    cfg = LocalizerConfig.for_backend(opts.backend, window=opts.window, costmap=opts.costmap.lower(),
+                                      use_lights=opts.use_lights, estimate_yaw_bias=opts.yaw_bias)
     if not opts.ground:
         cfg = dataclasses.replace(cfg, ground_sigma=None)
-    perception = (OraclePerception(seq, index, seed=opts.seed) if oracle
+    perception = (OraclePerception(seq, oracle_index(seq, index, opts.origin), seed=opts.seed) if oracle
                   else NetworkPerception(opts.perception, camera_hw=(seq.camera.height, seq.camera.width)))
     extra = {"costmap": cfg.costmap, "window": opts.window, "perception": "oracle" if oracle else str(opts.perception)}
+    if opts.backend != "default":   # metrics.json of the default back end stays as it was
+        extra["backend"] = opts.backend
     out = Path(opts.out)
     try:
         res = localize_sequence(seq, hd, perception, cfg, seed=opts.seed, index=index,

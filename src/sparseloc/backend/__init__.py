@@ -1,6 +1,8 @@
 """Back end: factors, the sliding-window localizer and the single-frame localizer."""
 
 from .localizer import (
+    ADDITIONS,
+    BACKENDS,
     DEFAULT_PRIOR_SIGMA,
     Localizer,
     LocalizerConfig,
@@ -8,4 +10,4 @@ from .localizer import (
     localize_single_frame,
 )
 
-__all__ = ["DEFAULT_PRIOR_SIGMA", "Localizer", "LocalizerConfig", "PoseEstimate", "localize_single_frame"]
+__all__ = ["ADDITIONS", "BACKENDS", "DEFAULT_PRIOR_SIGMA", "Localizer", "LocalizerConfig", "PoseEstimate", "localize_single_frame"]

@@ -58,8 +58,9 @@ class LocalizerConfig:
     image_margin: float = 10.0       # px: border points must project this far inside the image
     occlusion_px: float = 10.0       # px: border points projecting farther than this from any
                                      # drivable pixel are dropped (something hides the road there)
-    effective_points: float = 2.0    # the frame's border points count as this many independent
-                                     # ones (each residual weighs sqrt(this / M))
+    effective_points: float | None = 2.0   # the frame's border points count as this many
+                                     # independent ones (each residual weighs sqrt(this / M));
+                                     # None: every point is a full term (the paper)
     single_frame_effective_points: float = 10.0   # the same for one image alone (Table I)
     light_range: float = 80.0        # m: lights farther away are not used
     light_cauchy_k: float = 3.0      # Cauchy scale of a light's reprojection residual
@@ -84,7 +85,46 @@ class LocalizerConfig:
                                      # ground_radius; None = off
     ground_radius: float = 12.0      # m
 
+    @classmethod
+    def default(cls, **changes) -> LocalizerConfig:
+        """The default back end (``localize --backend default``): the paper's pose graph with
+        the additions of :data:`ADDITIONS`, each measured on the tuning drives. ``changes``:
+        fields to set on top."""
+        return dataclasses.replace(cls(), **changes)
+
+    @classmethod
+    def paper(cls, **changes) -> LocalizerConfig:
+        """The pose graph as the paper describes it (``localize --backend paper``): the default
+        with every one of :data:`ADDITIONS` taken out, nothing else changed. Why each value is
+        the paper's: docs/backend.md, "The paper configuration". ``changes``: fields to set on
+        top (e.g. ``costmap="d"`` for the paper's D baseline)."""
+        return dataclasses.replace(cls().without(*ADDITIONS), **changes)
+
+    @classmethod
+    def for_backend(cls, name: str, **changes) -> LocalizerConfig:
+        """The configuration of back end ``name`` (one of :data:`BACKENDS`)."""
+        if name not in BACKENDS:
+            raise ValueError(f"unknown back end {name!r}; choose one of {', '.join(BACKENDS)}")
+        return cls.paper(**changes) if name == "paper" else cls.default(**changes)
+
+    def without(self, *additions: str) -> LocalizerConfig:
+        """This configuration with the named :data:`ADDITIONS` taken out (their paper values)."""
+        return _set_fields(self, _addition_changes(additions))
+
+    def with_additions(self, *additions: str) -> LocalizerConfig:
+        """This configuration with the named :data:`ADDITIONS` put in (the default's values of
+        their fields): ``LocalizerConfig.paper().with_additions("road-surface")`` is the paper's
+        pose graph plus the road-surface factor."""
+        return _set_fields(self, _values_of(LocalizerConfig(), _addition_changes(additions)))
+
+    def additions(self) -> tuple[str, ...]:
+        """Names of the :data:`ADDITIONS` this configuration has (all for the default, none for
+        the paper's)."""
+        return tuple(name for name, changes in ADDITIONS.items() if _values_of(self, changes) != changes)
+
     def __post_init__(self) -> None:
+        if self.effective_points is not None and not self.effective_points > 0:
+            raise ValueError(f"effective_points must be positive or None, got {self.effective_points}")
         if self.window < 2:
             raise ValueError(f"window must hold at least 2 poses, got {self.window}")
         if self.costmap not in ("d", "d+"):
@@ -115,9 +155,58 @@ class PoseEstimate:
     rejected_lights: int = 0
 
 
+BACKENDS = ("default", "paper")
+
+# What the default back end adds to the paper's pose graph, by name: the field values that take
+# each addition out (the paper's; a nested dict sets fields of a nested config). The reasons, and
+# why each value is the paper's: docs/backend.md ("Why the defaults", "The paper configuration").
+# LocalizerConfig.paper() takes all of them out; an ablation row takes out one
+# (LocalizerConfig.default().without(name)) or puts one back (.paper().with_additions(name)).
+ADDITIONS: dict[str, dict] = {
+    "road-surface": {"ground_sigma": None},            # road-surface factor (not in the paper)
+    "odometry-scale": {"estimate_scale": False},       # online wheel-odometry scale
+    "occlusion-filter": {"occlusion_px": 0.0},         # border points off the drivable area dropped
+    "light-range-80m": {"light_range": 50.0,           # lights to 80 m; the paper's detections
+                        "matcher": {"max_range": 50.0}},   # reach ~50 m
+    "light-gate": {"light_gate_chi2": None},           # innovation gate on associated lights
+    "border-weights": {"effective_points": None},      # border points weighed as 2 independent ones
+    "cauchy-3sigma": {"lane_cauchy_k": 1.0,            # Cauchy scale 3 sigma; the paper's
+                      "light_cauchy_k": 1.0},          # rho(x) = log(1 + x) is 1 sigma
+    "distance-only-costmap": {"costmap_config": {"combine": "dist_plus_prob"}},
+                                                       # D+ without the probability weighting
+}
+
+
+def _addition_changes(names) -> dict:
+    """The merged field changes of the named additions (ValueError for an unknown name)."""
+    unknown = [n for n in names if n not in ADDITIONS]
+    if unknown:
+        raise ValueError(f"unknown back-end addition(s) {', '.join(map(repr, unknown))}; "
+                         f"choose from {', '.join(ADDITIONS)}")
+    out: dict = {}
+    for n in names:
+        for key, value in ADDITIONS[n].items():
+            out[key] = {**out.get(key, {}), **value} if isinstance(value, dict) else value
+    return out
+
+
+def _set_fields(obj, changes: dict):
+    """``obj`` (a frozen dataclass) with ``changes`` applied, nested dicts into nested dataclasses."""
+    return dataclasses.replace(obj, **{k: _set_fields(getattr(obj, k), v) if isinstance(v, dict) else v
+                                       for k, v in changes.items()})
+
+
+def _values_of(obj, changes: dict) -> dict:
+    """The current values in ``obj`` of the fields ``changes`` names (same nesting)."""
+    return {k: _values_of(getattr(obj, k), v) if isinstance(v, dict) else getattr(obj, k)
+            for k, v in changes.items()}
+
+
 def point_weight(cfg: LocalizerConfig, n_points: int) -> float:
     """Weight on each point's robust residual so that M correlated points count as
-    ``effective_points`` independent ones (never more than 1)."""
+    ``effective_points`` independent ones (never more than 1; 1 when it is None)."""
+    if cfg.effective_points is None:
+        return 1.0
     return float(min(1.0, np.sqrt(cfg.effective_points / max(n_points, 1))))
 
 

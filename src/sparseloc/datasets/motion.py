@@ -77,6 +77,8 @@ def emulate_odometry(poses: np.ndarray, timestamps: np.ndarray, model: OdometryM
     ypr_true = rot_to_ypr(D[:, :3, :3])
     yaw = th + g_hat * dt
     pitch = ypr_true[:, 1] + rng.normal(size=n) * model.sigma_pitch
+    if model.pitch_rate_bias:
+        pitch = pitch + model.pitch_rate_bias * dt
     roll = ypr_true[:, 2] + rng.normal(size=n) * model.sigma_roll
     dz = D[:, 2, 3] + rng.normal(size=n) * model.sigma_z
     deltas = matrices_from_xyz_ypr(np.column_stack([dx, dy, dz]), np.column_stack([yaw, pitch, roll]))

@@ -42,16 +42,19 @@ class OdometryModel:
     sigma_z: float = 0.005           # m per step
     sigma_pitch: float = np.radians(0.05)     # rad per step
     sigma_roll: float = np.radians(0.05)
+    pitch_rate_bias: float = 0.0     # rad/s: a pitch gyro's bias (a car without a calibrated IMU)
 
     def __post_init__(self) -> None:
         vals = [*self.alpha, self.scale_bias, self.yaw_rate_bias, self.sigma_z, self.sigma_pitch,
-                self.sigma_roll]
+                self.sigma_roll, self.pitch_rate_bias]
         if len(self.alpha) != 6 or not all(np.isfinite(vals)) or min(self.alpha) < 0:
             raise ValueError(f"odometry model needs six non-negative alphas and finite biases, got {self}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["alpha"] = list(self.alpha)
+        if not self.pitch_rate_bias:   # files and manifests of the models before it stay the same
+            del d["pitch_rate_bias"]
         return d
 
     def step_sigma(self, v: float, omega: float, dt: float) -> np.ndarray:
@@ -62,7 +65,8 @@ class OdometryModel:
         sw = np.sqrt(a[2] * v**2 + a[3] * omega**2) * dt + abs(self.yaw_rate_bias * dt)
         sg = np.sqrt(a[4] * v**2 + a[5] * omega**2) * dt
         # floors keep the information finite when the car stands still
-        return np.array([max(self.sigma_roll, 5e-4), max(self.sigma_pitch, 5e-4), max(np.hypot(sw, sg), 5e-4),
+        sp = self.sigma_pitch + abs(self.pitch_rate_bias * dt) if self.pitch_rate_bias else self.sigma_pitch
+        return np.array([max(self.sigma_roll, 5e-4), max(sp, 5e-4), max(np.hypot(sw, sg), 5e-4),
                          max(sv, 5e-3), max(abs(v * dt) * sw / 2.0, 5e-3), max(self.sigma_z, 5e-3)])
 
 

@@ -24,6 +24,16 @@ from ..geometry import PinholeCamera, forward_camera_extrinsic
 from ..maps import MapIndex, read_map, write_lanelet2
 from ..outdir import INCOMPLETE_MARKER
 from .city import CityConfig, generate_city
+from .conditions import (
+    WorldConditions,
+    condition_look,
+    condition_map,
+    condition_odometry,
+    condition_odometry_model,
+    condition_world,
+    renderer_sun,
+    traffic_options,
+)
 from .dress import dress_map
 from .drive import DriveConfig, simulate_drive
 from .lanegraph import LaneGraph
@@ -109,14 +119,17 @@ def simulate_drive_dataset(out: str | Path, *, seed: int = 0, length_km: float =
                            odometry: OdometryModel = OdometryModel(),
                            city: CityConfig | None = None, overwrite: bool = False,
                            progress: bool = True, origin=None, note=None,
-                           map_format: str = "lanelet2") -> dict:
+                           map_format: str = "lanelet2",
+                           conditions: WorldConditions = WorldConditions()) -> dict:
     """Simulate a drive and write it as a Lyft Level 5 dataset; returns the manifest.
 
     ``origin`` (a GeoOrigin): the frame a real ``map_path`` is read about; it is stored as the
     drive's ``map_origin``, so that ``localize`` reads the map the same way. ``note`` receives
     what the user should be told (the map's frame when it is the extent centre).
     ``map_format="lyft"`` also writes ``semantic_map.pb`` (+ ``meta.json``) and drives the map as
-    read back from it (:func:`lyft_world`), so that ``map.osm`` and it are the same map."""
+    read back from it (:func:`lyft_world`), so that ``map.osm`` and it are the same map.
+    ``conditions``: a harder world (:mod:`sparseloc.sim.conditions`), recorded in the manifest;
+    map faults go into ``map.osm`` only (the true map into ``groundtruth/map.osm``)."""
     from .lyft_writer import LyftWriter
     from .render import Appearance, Renderer, encode_jpeg
 
@@ -128,6 +141,8 @@ def simulate_drive_dataset(out: str | Path, *, seed: int = 0, length_km: float =
         raise InputError(None, f"--map-format must be one of {', '.join(MAP_FORMATS)}, got {map_format!r}")
     if map_path is not None and not Path(map_path).exists():
         raise InputError(map_path, "map file not found")
+    if conditions.map_faults and map_format == "lyft":
+        raise InputError(None, "map-fault conditions are written to map.osm only; use --map-format lanelet2")
     out = Path(out)
     stage = prepare_output(out, overwrite)
     try:
@@ -141,15 +156,21 @@ def simulate_drive_dataset(out: str | Path, *, seed: int = 0, length_km: float =
                                    graph=graph, signals=signals)
         except ValueError as e:
             raise InputError(map_path, str(e)) from None
+        odometry = condition_odometry_model(odometry, conditions)
         odo = emulate_odometry(drive.poses, drive.timestamps, odometry, seed=seed + 2)
+        odo, faults = condition_odometry(odo, drive, conditions, seed)
         cam = camera.camera()
-        write_lanelet2(world.map, stage / "map.osm")
-        renderer = Renderer(world, cam, seed=seed)
-        traffic = Traffic(graph, drive, seed=seed + 3)
+        written, map_faults = condition_map(world.map, conditions, drive, cam, seed)
+        write_lanelet2(written, stage / "map.osm")
+        seen, paint = condition_world(world, conditions, seed)
+        renderer = Renderer(seen, cam, seed=seed, sun=renderer_sun(conditions, drive))
+        traffic = Traffic(graph, drive, seed=seed + 3, **traffic_options(conditions))
         writer = LyftWriter(stage, cam, map_origin=world.map.origin, log_name=f"sim-{world.name}-{seed}",
                             location=world.name)
         gt_dir = stage / GROUNDTRUTH / "drivable"
         gt_dir.mkdir(parents=True)
+        if map_faults:   # what the world is, beside the outdated map
+            write_lanelet2(world.map, stage / GROUNDTRUTH / "map.osm")
         rng = np.random.default_rng(seed + 4)
         look = Appearance.random(rng)
         lights = []
@@ -157,7 +178,7 @@ def simulate_drive_dataset(out: str | Path, *, seed: int = 0, length_km: float =
             if k % int(max(1, round(30 * fps))) == 0:   # the light changes slowly (every ~30 s)
                 look = Appearance.random(rng)
             frame = renderer.render(drive.poses[k], direct_lanelets=drive.direct[k],
-                                    movers=traffic.boxes(k), appearance=look,
+                                    movers=traffic.boxes(k), appearance=condition_look(look, conditions, drive),
                                     light_states=signals.light_states(drive.timestamps[k]),
                                     rng=np.random.default_rng([seed, k]))
             writer.add_frame(float(drive.timestamps[k]), drive.poses[k],
@@ -178,6 +199,9 @@ def simulate_drive_dataset(out: str | Path, *, seed: int = 0, length_km: float =
             "camera": asdict(camera), "odometry_model": odometry.to_dict(),
             "source_map": str(map_path) if map_path else None,
         }
+        if not conditions.clean:   # a clean drive's manifest stays as it was
+            manifest["conditions"] = conditions.to_dict()
+            manifest["condition_faults"] = paint + map_faults + faults
         commit_output(stage, out, manifest)
         return manifest
     except BaseException:

@@ -32,16 +32,20 @@ class Traffic:
     (it is not shown while the ego car slows for an intersection), and ``n_cars`` cars drive
     their own random routes at constant speed. Cars never come within ``clearance`` m of the
     ego car.
+
+    ``heavy`` (the ``traffic=heavy`` condition of :mod:`sparseloc.sim.conditions`): six times
+    the cars, allowed to within 5 m of the ego car, and a queue of three lead cars 11–13 m apart
+    always ahead on streets, so that cars hide much of the lane borders.
     """
 
     def __init__(self, graph: LaneGraph, drive: Drive, seed: int = 0, n_cars: int | None = None,
-                 clearance: float = 8.0):
+                 clearance: float | None = None, heavy: bool = False):
         rng = np.random.default_rng(seed)
         self.drive = drive
-        self.clearance = clearance
+        self.clearance = (5.0 if heavy else 8.0) if clearance is None else clearance
         duration = float(drive.timestamps[-1] - drive.timestamps[0])
         if n_cars is None:
-            n_cars = max(4, len(graph.lanelet_ids) // 8)
+            n_cars = max(4, len(graph.lanelet_ids) // 8) * (6 if heavy else 1)
         self.cars = []
         for color in _car_colors(rng, n_cars):
             v = float(rng.uniform(6.0, 11.0))
@@ -57,6 +61,13 @@ class Traffic:
         k = np.arange(n)
         self.gap = 23.0 + 11.0 * np.sin(2 * np.pi * k / max(n / 7.0, 1.0) + rng.uniform(0, 6.3))
         self.lead_on = np.sin(2 * np.pi * k / max(n / 5.0, 1.0) + rng.uniform(0, 6.3)) > 0.0
+        self.queue: tuple[float, ...] = ()     # gaps (m) of further lead cars behind the first
+        self.queue_colors: list = []
+        if heavy:
+            self.gap = 0.45 * self.gap + 1.5      # 7–17 m
+            self.lead_on[:] = True
+            self.queue = (11.0, 24.0)
+            self.queue_colors = _car_colors(rng, len(self.queue))
         self._street = {int(i): is_street(graph, int(i)) for i in np.unique(drive.path_lanelet)}
 
     def boxes(self, k: int) -> list[Box3d]:
@@ -66,11 +77,15 @@ class Traffic:
         ego = d.poses[k, :3, 3]
         out = []
         if self.lead_on[k] and d.speed[k] > 3.0:
-            s_lead = d.distance[k] + self.gap[k]
-            i0, i1 = int(d.distance[k] / 0.25), int(min(s_lead / 0.25, len(d.path) - 1))
-            if i1 > i0 and all(self._street[int(j)] for j in np.unique(d.path_lanelet[i0:i1 + 1])):
+            leads = [(self.gap[k], self.lead_color)] + [(self.gap[k] + g, c) for g, c in
+                                                       zip(self.queue, self.queue_colors)]
+            for gap, color in leads:
+                s_lead = d.distance[k] + gap
+                i0, i1 = int(d.distance[k] / 0.25), int(min(s_lead / 0.25, len(d.path) - 1))
+                if not (i1 > i0 and all(self._street[int(j)] for j in np.unique(d.path_lanelet[i0:i1 + 1]))):
+                    break
                 p, yaw = _pose_on(d.path, s_lead)
-                out.append(self._box(p, yaw, self.lead_color))
+                out.append(self._box(p, yaw, color))
         for path, v, color in self.cars:
             p, yaw = _pose_on(path, v * t)
             dist = np.linalg.norm(p[:2] - ego[:2])

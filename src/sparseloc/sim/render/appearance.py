@@ -37,6 +37,22 @@ class Appearance:
         noise_sigma: Gaussian sensor noise (0..255 units).
         jpeg_quality: quality for :func:`encode_jpeg` (the renderer itself does not compress).
         name: ``day``, ``dusk``, ``overcast`` or any label.
+
+    The fields below are the harder worlds of :mod:`sparseloc.sim.conditions` (night, rain, low
+    sun); at their defaults the renderer draws exactly what it drew before they existed.
+
+    Attributes:
+        light_level: share of the daylight (sun and sky) on every surface that does not glow
+            itself (1 = day; night ≈ 0.05). Lit traffic lamps, car lamps and lit windows keep
+            their own brightness.
+        headlights: strength of the ego car's low beams (0 = off): two cones from the front of
+            the car, cut off just below the horizontal, lighting road and objects ahead.
+        bloom: halo of bright pixels (0 = none): light scattered in the lens around lamps.
+        wet: wet road (0 = dry … 1 = soaked): darker asphalt that mirrors what is above it
+            (Fresnel: strongest far away, at grazing angles), in puddles.
+        rain: falling rain (0 = none … 1 = heavy): streaks, lower contrast.
+        glare: veiling glare toward the sun (0 = none … 1 = strong): light scattered in the lens
+            and windscreen when the camera looks near the sun.
     """
 
     sun_elevation: float = float(DEFAULT_SUN_ELEVATION)
@@ -52,8 +68,26 @@ class Appearance:
     noise_sigma: float = 2.0
     jpeg_quality: int = 90
     name: str = "day"
+    light_level: float = 1.0
+    headlights: float = 0.0
+    bloom: float = 0.0
+    wet: float = 0.0
+    rain: float = 0.0
+    glare: float = 0.0
+
+    @property
+    def conditioned(self) -> bool:
+        """Whether any of the harder-world effects is on (else the frame is drawn as before)."""
+        return (self.light_level != 1.0 or self.headlights > 0 or self.bloom > 0 or self.wet > 0
+                or self.rain > 0 or self.glare > 0)
 
     def __post_init__(self) -> None:
+        if not (np.isfinite(self.light_level) and 0.0 < self.light_level <= 1.0):
+            raise ValueError(f"appearance: light_level must be in (0, 1], got {self.light_level}")
+        for name in ("headlights", "bloom", "wet", "rain", "glare"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and 0.0 <= v <= 2.0):
+                raise ValueError(f"appearance: {name} must be in [0, 2], got {v}")
         for name in ("sun_elevation", "sun_azimuth", "exposure", "color_temperature", "haze",
                      "shadow_strength", "motion_blur_px", "motion_blur_angle", "noise_sigma"):
             if not np.isfinite(getattr(self, name)):

@@ -243,11 +243,13 @@ class Canvas:
         self.colors = np.zeros((self.CAP, 3), np.float32)
         self.planes = np.zeros((self.CAP, 3), np.float32)
         self.inst = np.full(self.CAP, -1, np.int32)
+        self.emissive = np.zeros(self.CAP, bool)
         self.n = 1
 
-    def alloc(self, colors: np.ndarray, planes: np.ndarray, inst) -> np.ndarray:
-        """Ids (n,) for n primitives with colours (n,3), planes (n,3), instance codes (n,);
-        0 (draw nothing) once the buffer is full."""
+    def alloc(self, colors: np.ndarray, planes: np.ndarray, inst, emissive=False) -> np.ndarray:
+        """Ids (n,) for n primitives with colours (n,3), planes (n,3), instance codes (n,) and
+        whether each glows itself (bool or (n,): lit lamps, lit windows); 0 (draw nothing) once
+        the buffer is full."""
         n = len(colors)
         if self.n + n > self.CAP:
             return np.zeros(n, dtype=np.int64)
@@ -255,6 +257,7 @@ class Canvas:
         self.colors[out] = colors
         self.planes[out] = planes
         self.inst[out] = inst
+        self.emissive[out] = emissive
         self.n += n
         return out
 

@@ -114,8 +114,8 @@ class ObjectPainter:
         groups, quads = [], []
         for j, f in zip(vb.tolist(), vf.tolist()):
             dec = (bs if static[j] else movers).decals[idx[j]]
-            for q, rgb, reflective in dec.get(f, ()):
-                groups.append((j, f, len(q), rgb, reflective))
+            for q, rgb, reflective, emissive in dec.get(f, ()):
+                groups.append((j, f, len(q), rgb, reflective, emissive))
                 quads.append(q)
         dec_cmds: dict = {}
         if quads:
@@ -133,10 +133,10 @@ class ObjectPainter:
             gf = np.array([g[1] for g in groups])
             gs = shade[gj, gf]
             grgb = np.array([g[3] for g in groups]) * np.where([g[4] for g in groups], gs ** 0.3, gs)[:, None]
-            gid = canvas.alloc(grgb, planes[gj, gf], inst[gj]).tolist()
+            gid = canvas.alloc(grgb, planes[gj, gf], inst[gj], np.array([g[5] for g in groups])).tolist()
             n_ok = np.add.reduceat(ok, off[:-1]).tolist()
             off = off.tolist()
-            for gi, (j, f, _, _, _) in enumerate(groups):
+            for gi, (j, f, _, _, _, _) in enumerate(groups):
                 if n_ok[gi]:
                     a, b = off[gi], off[gi + 1]
                     dec_cmds.setdefault((j, f), []).append((1, list(pts[a:b][ok[a:b]]), gid[gi]))
@@ -232,8 +232,9 @@ class ObjectPainter:
         lamp_col = np.array([[(LAMP_LIT if name == states[int(ls.ids[i])] else LAMP_OFF)[name]
                               * (1.0 if name == states[int(ls.ids[i])] else fshade[j])
                               for name in LIGHT_COLORS] for j, i in enumerate(idx.tolist())])
+        lit = np.array([[name == states[int(ls.ids[i])] for name in LIGHT_COLORS] for i in idx.tolist()])
         lid = canvas.alloc(lamp_col.reshape(-1, 3), np.repeat(fplane, 3, axis=0),
-                           np.repeat(inst, 3)).reshape(n, 3)
+                           np.repeat(inst, 3), lit.ravel()).reshape(n, 3)
         fr_face = ls.front[idx]
         last = np.lexsort((vf == fr_face[vb], vb))       # per light, its front face last
         for j, f in zip(vb[last].tolist(), vf[last].tolist()):

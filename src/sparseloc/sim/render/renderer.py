@@ -15,7 +15,25 @@ from ..shapes import lanelet_bounds, lanelet_polygon
 from ..signals import SignalPlan
 from ..world import Box3d, World
 from .appearance import Appearance, frame_lighting
-from .common import DETAIL_PX, LIGHT_COLORS, LOW, MARCH_STEPS, MAX_GROUND, Frame, RenderedFrame
+from .common import (
+    DETAIL_PX,
+    LIGHT_COLORS,
+    LOW,
+    MARCH_STEPS,
+    MAX_GROUND,
+    Frame,
+    RenderedFrame,
+)
+from .effects import (
+    PUDDLE_SIZE,
+    PUDDLE_TEXEL,
+    bloom,
+    headlight_illuminance,
+    puddle_texture,
+    rain,
+    sun_glare,
+    wet_road,
+)
 from .geometry import Canvas, linear_blur, zipper
 from .ground_rays import GroundRays
 from .labels import LabelPainter
@@ -33,10 +51,12 @@ class Renderer(GroundRays, ObjectPainter, LabelPainter):
         seed: seed of textures, facades, tree crowns, default light states and of each frame's
             noise when ``render`` gets no ``rng``.
         max_distance: objects farther than this (m) are not drawn.
+        sun: (3,) unit vector toward the sun the ground shadows are baked for (default: the
+            world's default sun, elevation 55°); a low sun casts long shadows.
     """
 
     def __init__(self, world: World, camera: PinholeCamera, *, ground_resolution: float = 0.1,
-                 seed: int = 0, max_distance: float = 300.0):
+                 seed: int = 0, max_distance: float = 300.0, sun: np.ndarray | None = None):
         if not isinstance(world, World):
             raise ValueError(f"world must be a sparseloc.sim.World, got {type(world).__name__}")
         if not isinstance(camera, PinholeCamera):
@@ -55,7 +75,8 @@ class Renderer(GroundRays, ObjectPainter, LabelPainter):
             raise ValueError(f"max_distance must be positive, got {max_distance}")
         self.world, self.camera, self.seed = world, camera, int(seed)
         self.max_distance = float(max_distance)
-        self.ground: GroundRasters = build_ground_rasters(world, ground_resolution, self.seed)
+        self.ground: GroundRasters = build_ground_rasters(world, ground_resolution, self.seed, sun=sun)
+        self._puddles: np.ndarray | None = None    # made on the first wet frame
         self.H, self.W = H, W
         self._K = K
         self._Kinv = np.linalg.inv(K)
@@ -224,6 +245,9 @@ class Renderer(GroundRays, ObjectPainter, LabelPainter):
         a = (g_lit - g_shadow * shadow.astype(np.float32)) * (h * ground) * grain
         hz = np.float32(1.0) - h
         oid = np.where(obj, ids, 0)
+        oh = h           # light on each object pixel (hazed)
+        if app.conditioned:
+            a, oh = self._scene_light(app, M, fr, D, t, invz, obj, ground, oid, canvas, a, h, grain)
         sky_idx = self._sky_index(D, sky)
         sky_lut = self._sky_lut(app)
         glow = self._sun_glow(app, D, sky, view_axis)
@@ -234,7 +258,7 @@ class Renderer(GroundRays, ObjectPainter, LabelPainter):
         for ch in range(3):
             x = rgba[:, ch].astype(np.float32)
             x *= a
-            x += np.take(colors[:, ch], oid) * h
+            x += np.take(colors[:, ch], oid) * oh
             x += hz * hor[ch]
             x += np.take(sky_lut[:, ch], sky_idx)
             if glow is not None:
@@ -248,6 +272,8 @@ class Renderer(GroundRays, ObjectPainter, LabelPainter):
         instance = np.where(obj, np.take(inst, ids), -1).astype(np.int32).reshape(H, W)
         lights = self._light_labels(fr, instance, light_ids, states)
         self._glow(img, fr, lights, gains, app.haze)
+        if app.conditioned:
+            img = self._weather(img, app, fr, D, t, sky, ground, road & ~obj, gains, rng)
         if app.motion_blur_px >= 0.75:
             img = linear_blur(img, app.motion_blur_px, app.motion_blur_angle)
         if app.noise_sigma > 0:
@@ -256,3 +282,57 @@ class Renderer(GroundRays, ObjectPainter, LabelPainter):
         np.clip(img, 0, 255, out=img)
         image = (img + 0.5).astype(np.uint8)
         return RenderedFrame(image=image, drivable=drivable, lights=lights, instance=instance)
+
+    # -- harder worlds (sparseloc.sim.conditions): only when Appearance.conditioned ----------
+
+    def _scene_light(self, app: Appearance, M: np.ndarray, fr: Frame, D, t, invz, obj, ground, oid,
+                     canvas: Canvas, a: np.ndarray, h: np.ndarray, grain: np.ndarray):
+        """Light of a dark scene: daylight scaled by ``app.light_level`` on everything but what
+        glows itself (lit lamps and windows, brighter against the dark), plus the low beams.
+        Returns the ground factor (N,) and the object-pixel factor (N,) of the frame's pixels."""
+        ll = np.float32(app.light_level)
+        emissive = np.take(canvas.emissive[:canvas.n], oid) & obj
+        E = np.float32(0.0)
+        if app.headlights > 0:
+            depth = np.where(obj, np.float32(1.0) / np.maximum(invz, np.float32(1e-9)),
+                             np.where(ground, t, np.float32(0.0)))
+            Pw = fr.c.astype(np.float32) + depth[:, None] * D
+            Pv = (Pw - M[:3, 3].astype(np.float32)) @ M[:3, :3].astype(np.float32)
+            E = headlight_illuminance(Pv, app.headlights) * (ground | obj)
+        a = a * ll + E * (h * ground) * grain
+        glow = np.float32(1.0 + 1.5 * (1.0 - app.light_level))
+        oh = h * np.where(emissive, glow, ll + E)
+        return a, oh
+
+    def _weather(self, img: np.ndarray, app: Appearance, fr: Frame, D, t, sky, ground, road,
+                 gains: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Wet road, glare toward the sun, bloom of bright lamps and falling rain (as asked)."""
+        H, W = self.H, self.W
+        if app.wet > 0:
+            if self._puddles is None:
+                self._puddles = puddle_texture(self.seed)
+            k, p = np.float32(1.0 / PUDDLE_TEXEL), np.float32(PUDDLE_SIZE)
+            tg = np.where(ground, t, np.float32(0.0))
+            gx = (np.float32(fr.c[0]) + tg * D[:, 0]) * k
+            gy = (np.float32(fr.c[1]) + tg * D[:, 1]) * k
+            gx = (gx - np.floor(gx / p) * p).reshape(H, W)
+            gy = (gy - np.floor(gy / p) * p).reshape(H, W)
+            puddles = cv2.remap(self._puddles, gx, gy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+            elevation = (D[:, 2] / self._ray_norm).reshape(H, W)
+            img = wet_road(img, elevation, road.reshape(H, W), ground.reshape(H, W), puddles, app.wet)
+        if app.glare > 0 and app.sun_elevation > -0.05:
+            sun = app.sun.astype(np.float32)
+            cos_to_sun = ((D @ sun) / self._ray_norm).reshape(H, W)
+            d = sun @ fr.R.astype(np.float32)           # the sun's direction in the camera frame
+            sun_px, visible = None, 0.3
+            if d[2] > 1e-3:
+                sun_px = (self._K @ (d / d[2]))[:2]
+                u, v = int(round(sun_px[0])), int(round(sun_px[1]))
+                inside = 0 <= u < W and 0 <= v < H
+                visible = (1.0 if sky.reshape(H, W)[v, u] else 0.15) if inside else 0.8
+            img = sun_glare(img, cos_to_sun, app.glare, visible, sun_px, gains)
+        if app.bloom > 0:
+            img = bloom(img, app.bloom)
+        if app.rain > 0:
+            img = rain(img, app.rain, rng)
+        return img

@@ -23,7 +23,7 @@ class BoxSet:
     kinds: list
     center: np.ndarray
     radius: np.ndarray
-    decals: list   # per box: {face: [(quads (K,4,3), rgb (3,), reflective: bool)]}
+    decals: list   # per box: {face: [(quads (K,4,3), rgb (3,), reflective: bool, emissive: bool)]}
 
 
 def box_set(boxes: Sequence[Box3d], terrain, sink: bool, seed: int, decorate: bool = True) -> BoxSet:
@@ -69,8 +69,9 @@ def quad(a: np.ndarray, e: np.ndarray, s0, s1, z0, z1) -> np.ndarray:
 def box_decals(corners: np.ndarray, kind: str, terrain, rng: np.random.Generator) -> dict:
     """Flat details on the side faces of a box: building windows; car glass and wheels.
 
-    Returns ``{face: [(quads (K,4,3), rgb (3,), reflective)]}`` in world coordinates, slightly in
-    front of the face. Faces 0..3 are the sides of :data:`FACES`.
+    Returns ``{face: [(quads (K,4,3), rgb (3,), reflective, emissive)]}`` in world coordinates,
+    slightly in front of the face (emissive: lit windows and car lamps, which glow at night).
+    Faces 0..3 are the sides of :data:`FACES`.
     """
     out: dict[int, list] = {}
     zb, zt = corners[0, 2], corners[4, 2]
@@ -111,9 +112,9 @@ def box_decals(corners: np.ndarray, kind: str, terrain, rng: np.random.Generator
             bright = rng.random(len(q)) < 0.35
             lst = []
             if (~bright).any():
-                lst.append((q[~bright], glass, True))
+                lst.append((q[~bright], glass, True, False))
             if bright.any():
-                lst.append((q[bright], glass * 1.9 + 25, True))
+                lst.append((q[bright], glass * 1.9 + 25, True, True))
             out[f] = lst
     elif kind == "car":
         for f in range(4):
@@ -125,15 +126,15 @@ def box_decals(corners: np.ndarray, kind: str, terrain, rng: np.random.Generator
             lst = []
             if f in (0, 2):   # long sides: side windows and two wheels
                 lst.append((quad(a2, e, 0.18, 0.82, zb + 0.58 * H, zb + 0.9 * H),
-                            np.array([28.0, 33.0, 40.0]), True))
+                            np.array([28.0, 33.0, 40.0]), True, False))
                 lst.append((quad(a2, e, [0.12, 0.7], [0.3, 0.88], zb, zb + 0.3 * H),
-                            np.array([16.0, 16.0, 16.0]), False))
+                            np.array([16.0, 16.0, 16.0]), False, False))
             else:             # front (1) and back (3): wind screen, head or tail lights
                 lst.append((quad(a2, e, 0.1, 0.9, zb + 0.58 * H, zb + 0.9 * H),
-                            np.array([28.0, 33.0, 40.0]), True))
+                            np.array([28.0, 33.0, 40.0]), True, False))
                 lamp = np.array([225.0, 225.0, 210.0]) if f == 1 else np.array([150.0, 18.0, 16.0])
                 lamps = quad(a2, e, [0.06, 0.78], [0.22, 0.94], zb + 0.4 * H, zb + 0.52 * H)
-                lst.append((lamps, lamp, False))
+                lst.append((lamps, lamp, False, True))
             out[f] = lst
     return out
 
