@@ -58,10 +58,8 @@ def build_fixture_map() -> HdMap:
 
 
 def tiny_network(height: int, width: int, **extra) -> dict:
-    """Preset overrides that make the cpu network small enough for tests (random trunk weights:
-    the ImageNet ones are pinned by test_perception_backbone_lite.py)."""
+    """Preset overrides that make the cpu network small enough for tests."""
     return {"input.height": height, "input.width": width, "fpn.channels": 16, "semantic.channels": 8,
-            "backbone.weights": None,
             "roi.representation_size": 32, "rpn.batch_size_per_image": 32,
             "roi.batch_size_per_image": 32, "rpn.post_nms_top_n_test": 50, **extra}
 

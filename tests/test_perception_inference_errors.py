@@ -189,7 +189,7 @@ def test_weights_of_another_preset(tmp_path):
 def test_weights_of_another_backbone(tmp_path):
     other = EvidentialMultiTaskNet(tiny_cfg(**{"backbone.name": "efficientnet_b1"}))
     path = write_checkpoint(tmp_path / "b1.pt", tiny_cfg(), model=other)
-    with pytest.raises(InputError, match=r"b1.pt: weights do not fit.*efficientnet_lite0.*unexpected"):
+    with pytest.raises(InputError, match=r"b1.pt: weights do not fit.*efficientnet_b0.*unexpected"):
         Perception.from_checkpoint(path)
 
 

@@ -151,11 +151,11 @@ def test_determinism_with_fixed_seed():
 
 def test_presets_load_and_build():
     cpu, paper = load_config("cpu"), load_config(CONFIG_DIR / "paper.toml")
-    assert (cpu.name, cpu.backbone.name, cpu.input.height, cpu.input.width) == ("cpu", "efficientnet_lite0", 360, 640)
-    assert (cpu.semantic.evidence, cpu.roi.box_coding) == ("exp", "edges")
-    b0 = load_config("cpu_b0")   # the former network: B0 from random weights, torchvision's box coding
-    assert (b0.backbone.name, b0.backbone.weights, b0.semantic.evidence, b0.roi.box_coding) == (
-        "efficientnet_b0", None, "relu", "center")
+    assert (cpu.name, cpu.backbone.name, cpu.input.height, cpu.input.width) == ("cpu", "efficientnet_b0", 288, 512)
+    assert (cpu.backbone.weights, cpu.semantic.evidence, cpu.roi.box_coding) == (None, "relu", "center")
+    lite = load_config("cpu_lite")   # the pretrained candidate: Lite0, exp evidence, one NIG per edge
+    assert (lite.backbone.name, lite.input.height, lite.input.width, lite.semantic.evidence, lite.roi.box_coding) == (
+        "efficientnet_lite0", 360, 640, "exp", "edges")
     assert (paper.name, paper.backbone.name, paper.input.height, paper.input.width) == (
         "paper", "efficientnet_b3", 720, 1280,
     )

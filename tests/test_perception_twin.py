@@ -58,5 +58,5 @@ def test_export_is_half_size_and_predicts_the_same(trained):
 def test_export_ships_under_the_given_preset_name(trained):
     data, ckpt, base = trained
     before = Perception.from_checkpoint(ckpt).cfg.name
-    shipped = export_checkpoint(ckpt, base / "named.pt", name="cpu")["checkpoint"]
-    assert before != "cpu" and Perception.from_checkpoint(shipped).cfg.name == "cpu"
+    shipped = export_checkpoint(ckpt, base / "named.pt", name="shipped")["checkpoint"]
+    assert before != "shipped" and Perception.from_checkpoint(shipped).cfg.name == "shipped"
