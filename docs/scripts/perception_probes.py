@@ -1,6 +1,7 @@
 """Short training probes behind docs/perception.md (run from the repository root).
 
   python docs/scripts/perception_probes.py evidence DATA OUT   # raw calibration: ReLU vs exp evidence, KL on/off
+  python docs/scripts/perception_probes.py roi-scores CKPT DATA   # box classifier on lights vs background, FPN sizes
   python docs/scripts/perception_probes.py tuning d11 d12 --checkpoint CKPT [--starts 0 1]
       # the D+ and D pose graphs with a network on the tuning drives, several starts each
 
@@ -89,6 +90,45 @@ def tuning(args) -> None:
     print(json.dumps(out))
 
 
+def roi_scores(args) -> None:
+    """The RoI classifier's light probability for proposals on a light (IoU ≥ 0.5) and on
+    background (IoU < 0.2), on every 4th of the first 120 val images, and the FPN outputs' size."""
+    import torch.nn.functional as F
+    from torchvision.models.detection.image_list import ImageList
+    from torchvision.ops import box_iou
+
+    from sparseloc.perception.data import BddPerceptionDataset
+    from sparseloc.perception.inference import Perception
+
+    m = Perception.from_checkpoint(args.checkpoint).model.eval()
+    hw = (m.cfg.input.height, m.cfg.input.width)
+    ds = BddPerceptionDataset(args.data, "val", hw, augment=False, max_images=120)
+    pos, neg, fpn, sizes = [], [], [], []
+    with torch.no_grad():
+        for i in range(0, len(ds), 4):
+            img, t = ds[i]
+            if not len(t["boxes"]):
+                continue
+            x = (img[None] - m.mean) / m.std
+            f = m.backbone(x)
+            fpn.append(float(f["0"].abs().mean()))
+            props, _ = m.rpn(ImageList(x, [hw]), f)
+            p = props[0]
+            logits, _ = m.roi_heads.box_predictor(m.roi_heads.box_head(m.roi_heads.box_roi_pool(f, [p], [hw])))
+            prob = F.softmax(logits, -1)[:, 1]
+            iou = box_iou(p, t["boxes"]).max(1).values
+            pos += prob[iou >= 0.5].tolist()
+            neg += prob[iou < 0.2].tolist()
+            sizes.append(p[:20, 2:] - p[:20, :2])
+    sizes = torch.cat(sizes)
+    print(json.dumps({"on_lights": {"n": len(pos), "mean": round(sum(pos) / max(len(pos), 1), 3),
+                                    "distinct": len({round(v, 6) for v in pos})},
+                      "background": {"n": len(neg), "mean": round(sum(neg) / max(len(neg), 1), 3),
+                                     "share_above_0.2": round(sum(v > 0.2 for v in neg) / max(len(neg), 1), 3)},
+                      "fpn_stride4_mean_abs": round(sum(fpn) / len(fpn), 1),
+                      "top_proposal_sizes_distinct": int(len(torch.unique(sizes.round(decimals=2), dim=0)))}))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -99,6 +139,10 @@ def main() -> None:
     e.add_argument("--epochs", type=int, default=2)
     e.add_argument("--variants", nargs="+", default=list(EVIDENCE_VARIANTS), choices=list(EVIDENCE_VARIANTS))
     e.add_argument("--threads", type=int, default=2)
+    r = sub.add_parser("roi-scores")
+    r.add_argument("checkpoint")
+    r.add_argument("data")
+    r.add_argument("--threads", type=int, default=2)
     t = sub.add_parser("tuning")
     t.add_argument("drives", nargs="+")
     t.add_argument("--checkpoint", required=True)
@@ -107,7 +151,7 @@ def main() -> None:
     args = ap.parse_args()
     set_threads(args.threads)
     torch.manual_seed(0)
-    {"evidence": evidence, "tuning": tuning}[args.cmd](args)
+    {"evidence": evidence, "tuning": tuning, "roi-scores": roi_scores}[args.cmd](args)
 
 
 if __name__ == "__main__":
