@@ -346,3 +346,20 @@ def test_exp_evidence_is_the_exponential_of_the_head_output():
         e = exp_head(feats, (24, 32))
     torch.testing.assert_close(e, torch.exp(torch.clamp(x, max=EXP_CLAMP)), rtol=1e-4, atol=1e-5)
     assert float(x.max()) > EXP_CLAMP and torch.isfinite(e.half()).all()
+
+
+def test_fpn_norm_batch_normalises_every_fpn_output_in_training():
+    import torch.nn as nn
+
+    images, _ = make_batch(4)
+    plain, normed = build(6), build(6, **{"fpn.norm": "batch"})
+    assert not any(isinstance(m, nn.BatchNorm2d) for m in plain.backbone.fpn.modules())
+    assert sum(isinstance(m, nn.BatchNorm2d) for m in normed.backbone.fpn.modules()) == 8   # 4 inner + 4 layer convs
+    normed.train()
+    with torch.no_grad():
+        feats = normed.backbone((images - normed.mean) / normed.std)
+    for v in feats.values():   # the last op of each level is a BatchNorm over the batch
+        std = v.transpose(0, 1).flatten(1).std(dim=1)
+        assert torch.allclose(std, torch.ones_like(std), atol=0.05)
+    with pytest.raises(ValueError, match="fpn.norm"):
+        validate(tiny_cfg(**{"fpn.norm": "group"}))

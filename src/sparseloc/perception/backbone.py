@@ -208,14 +208,20 @@ class BackboneWithFPN(nn.Module):
         weights: optional weights of the trunk (a local torchvision state_dict for the B
             variants, ``package:…`` for the Lite ones).
         stochastic_depth: torchvision's ``stochastic_depth_prob`` of the trunk (training only).
+        fpn_norm: ``"none"`` (torchvision's plain FPN) or ``"batch"`` (BatchNorm after each of its
+            convolutions: outputs of order 1 whatever the trunk's scale; the RoI head's fully
+            connected layers see them unnormalised).
     """
 
     def __init__(self, name: str, fpn_channels: int, weights: str | Path | None = None,
-                 stochastic_depth: float = 0.2):
+                 stochastic_depth: float = 0.2, fpn_norm: str = "none"):
         super().__init__()
         self.trunk = (LiteTrunk(name, weights, stochastic_depth) if name in LITE_PACKAGES
                       else EfficientNetTrunk(name, weights, stochastic_depth))
-        self.fpn = FeaturePyramidNetwork(self.trunk.out_channels, fpn_channels)
+        if fpn_norm not in ("none", "batch"):
+            raise ValueError(f"fpn norm must be 'none' or 'batch', got {fpn_norm!r}")
+        self.fpn = FeaturePyramidNetwork(self.trunk.out_channels, fpn_channels,
+                                         norm_layer=nn.BatchNorm2d if fpn_norm == "batch" else None)
         self.out_channels = fpn_channels
 
     def forward(self, x: Tensor) -> "OrderedDict[str, Tensor]":

@@ -63,9 +63,11 @@ class BackboneConfig:
 
 @dataclass(frozen=True)
 class FpnConfig:
-    """``torchvision.ops.FeaturePyramidNetwork`` over the backbone stages at strides 4/8/16/32."""
+    """``torchvision.ops.FeaturePyramidNetwork`` over the backbone stages at strides 4/8/16/32;
+    ``norm``: ``"none"`` or ``"batch"`` (BatchNorm after each FPN convolution)."""
 
     channels: int = 64
+    norm: str = "none"
 
 
 @dataclass(frozen=True)
@@ -165,6 +167,8 @@ def validate(cfg: PerceptionConfig) -> None:
         raise ValueError(f"perception config: semantic.mode {cfg.semantic.mode!r} not in {SEMANTIC_MODES}")
     if cfg.semantic.evidence not in EVIDENCE_ACTIVATIONS:
         raise ValueError(f"perception config: semantic.evidence {cfg.semantic.evidence!r} not in {EVIDENCE_ACTIVATIONS}")
+    if cfg.fpn.norm not in ("none", "batch"):
+        raise ValueError(f"perception config: fpn.norm {cfg.fpn.norm!r} not in ('none', 'batch')")
     if cfg.roi.box_coding not in BOX_CODINGS:
         raise ValueError(f"perception config: roi.box_coding {cfg.roi.box_coding!r} not in {BOX_CODINGS}")
     if len(cfg.rpn.anchor_sizes) != 4:

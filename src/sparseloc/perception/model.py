@@ -69,7 +69,7 @@ class EvidentialMultiTaskNet(nn.Module):
         self.recalibration = Recalibration()
 
         self.backbone = BackboneWithFPN(cfg.backbone.name, cfg.fpn.channels, cfg.backbone.weights,
-                                        cfg.backbone.stochastic_depth)
+                                        cfg.backbone.stochastic_depth, cfg.fpn.norm)
         c = self.backbone.out_channels
         self.semantic_head = SemanticHead(
             c, len(LEVEL_NAMES), cfg.semantic.channels, cfg.semantic.num_classes,
