@@ -1,0 +1,302 @@
+"""Global pose search for one image in front of the local solver.
+
+A local solver (Levenberg–Marquardt on the lane-border cost) converges to the minimum of the
+basin it starts in; from a start a metre and several degrees off that is often the wrong one (a
+neighbouring lane border, a yaw that lines the borders up with the wrong lines). The search
+runs the local solver from the start, and also scores a grid of hypotheses around the start over
+the directions one image observes poorly — yaw and lateral offset (longitudinal on request;
+pitch without ``ground``) — on a coarse cost map with a wide distance cap, keeps the best few
+distinct ones, refines each with the same coarse-to-fine LM stages
+(:func:`~sparseloc.backend.localizer.localize_single_frame`) and keeps the one of least
+:func:`objective`.
+
+The objective is what the solver minimises, made comparable across poses: each pose is scored
+on the map points *it* sees (mean robust cost times the points one image counts as) plus the
+start prior. Scoring every pose on one common set — the points the start sees — favours poses
+that look where the start looks: at a start 7° off in yaw it preferred yaws farther off still.
+
+With ``ground`` every hypothesis is put on the map's road plane (height above it 0, body axis
+along its normal, heading kept), which fixes height, pitch and roll from the map.
+
+Scoring is vectorised: the H hypotheses' projections of the P candidate points are one (H,P,3)
+array, the cost map is sampled at all H·P pixels in one call. ``confident`` compares the best
+objective with that of a *distinct* refined pose (laterally or in yaw farther than the config's
+thresholds): a second basin almost as good means the image cannot tell them apart.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from ..costmap import build_costmap
+from ..geometry import (
+    PinholeCamera,
+    as_matrix,
+    as_pose3,
+    inverse,
+    matrices_from_xyz_ypr,
+    pose_error,
+)
+from ..maps import MapIndex
+from ..observation import PerceptionOutput
+from .factors import cauchy_whiten, lane_border_error
+from .localizer import LocalizerConfig, localize_single_frame, subsample
+
+FINE_SIGMA_PX = 4.0   # the fine stage's σ of localize_single_frame
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    """Grid and acceptance of :func:`global_search`.
+
+    The grid spans ±``span_sigma``·σ of the start's uncertainty in each searched direction
+    (at least one step each side), with the given steps; ``max_hypotheses`` caps its size (the
+    steps grow evenly when the span would need more)."""
+
+    span_sigma: float = 2.5
+    yaw_step_deg: float = 1.0
+    pitch_step_deg: float = 1.0
+    lat_step_m: float = 0.25
+    lon_step_m: float = 1.0
+    max_hypotheses: int = 6000
+    coarse_cap: float = 60.0      # px: distance cap of the scoring cost map
+    coarse_sigma: float = 8.0     # px: one standard deviation of the scoring residuals
+    refine: int = 4               # best distinct hypotheses refined by LM
+    distinct_lat_m: float = 0.5   # hypotheses at least this far apart laterally, or
+    distinct_yaw_deg: float = 2.0  # this far in yaw, are distinct
+    confident_ratio: float = 1.3  # confident when the second-best distinct cost ≥ ratio × best
+    max_points: int = 2000        # candidate map points (each pose scores those it sees)
+    search_lon: bool = False      # longitudinal offsets too (one image rarely observes them)
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """Outcome of :func:`global_search`.
+
+    Attributes:
+        T_world_vehicle: (4,4) the pose of least final cost.
+        cost: its :func:`objective` on the fine cost map.
+        covariance: (6,6) [ω, v] Gauss–Newton covariance of the lane-border residuals at the pose
+            with the start's prior (right perturbations).
+        confident: the runner-up distinct hypothesis costs at least ``confident_ratio`` × ``cost``.
+        gap: that ratio (inf when no distinct runner-up was refined).
+        hypotheses: number of grid hypotheses scored.
+        points: map border points in the common cost.
+    """
+
+    T_world_vehicle: np.ndarray
+    cost: float
+    covariance: np.ndarray
+    confident: bool
+    gap: float
+    hypotheses: int
+    points: int
+
+
+def _axis(sigma: float, span: float, step: float) -> np.ndarray:
+    """Evenly spaced offsets over ±span·sigma with about ``step`` spacing (0 always included)."""
+    half = max(span * sigma, step)
+    n = int(np.ceil(half / step))
+    return np.linspace(-n * step, n * step, 2 * n + 1)
+
+
+def hypothesis_grid(start_sigma: np.ndarray, search: SearchConfig = SearchConfig(),
+                    ground: bool = False) -> np.ndarray:
+    """(H,6) offsets ``[lon, lat, z, yaw, pitch, roll]`` (m, rad) in the start's vehicle frame.
+
+    ``start_sigma`` (6,) [ω rad (roll, pitch, yaw), v m (lon, lat, z)] as GTSAM orders it.
+    Pitch is searched only without ``ground`` (the road plane gives it). The steps are widened
+    together when the grid would exceed ``max_hypotheses``.
+    """
+    s = np.asarray(start_sigma, dtype=float).reshape(6)
+    steps = np.array([search.lon_step_m, search.lat_step_m, np.radians(search.yaw_step_deg),
+                      np.radians(search.pitch_step_deg)])
+    sig = np.array([s[3], s[4], s[2], s[1]])
+    use = [search.search_lon, True, True, not ground]
+    grow = 1.0
+    while True:
+        axes = [_axis(sg, search.span_sigma, st * grow) if u else np.zeros(1)
+                for sg, st, u in zip(sig, steps, use)]
+        if np.prod([len(a) for a in axes]) <= search.max_hypotheses:
+            break
+        grow *= 1.15
+    lon, lat, yaw, pitch = (g.ravel() for g in np.meshgrid(*axes, indexing="ij"))
+    zero = np.zeros_like(lon)
+    return np.stack([lon, lat, zero, yaw, pitch, zero], axis=1)
+
+
+def hypothesis_poses(T_start, offsets: np.ndarray) -> np.ndarray:
+    """(H,4,4) ``T_start · ΔT(offset)`` for (H,6) offsets [lon, lat, z, yaw, pitch, roll]."""
+    off = np.asarray(offsets, dtype=float).reshape(-1, 6)
+    return as_matrix(T_start)[None] @ matrices_from_xyz_ypr(off[:, :3], off[:, 3:])
+
+
+def snap_to_plane(T_world_vehicle: np.ndarray, normal: np.ndarray, offset: float) -> np.ndarray:
+    """(H,4,4) poses moved onto the plane ``n·p + d = 0``: body z along ``n``, heading kept
+    (the body x axis projected onto the plane), origin at height 0."""
+    T = np.array(T_world_vehicle, dtype=float).reshape(-1, 4, 4)
+    n = np.asarray(normal, dtype=float) / np.linalg.norm(normal)
+    x = T[:, :3, 0] - (T[:, :3, 0] @ n)[:, None] * n
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    y = np.cross(np.broadcast_to(n, x.shape), x)
+    T[:, :3, 0], T[:, :3, 1], T[:, :3, 2] = x, y, n
+    t = T[:, :3, 3]
+    T[:, :3, 3] = t - (t @ n + offset)[:, None] * n
+    return T
+
+
+def project_many(points: np.ndarray, T_world_vehicle: np.ndarray, camera: PinholeCamera) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (H,P,2) and depths (H,P) of (P,3) world points for (H,4,4) vehicle poses (the
+    same model as :meth:`PinholeCamera.project`, all poses in one pass)."""
+    T = np.asarray(T_world_vehicle, dtype=float).reshape(-1, 4, 4)
+    T_cw = inverse(camera.T_vehicle_camera.matrix())[None] @ np.linalg.inv(T)   # (H,4,4) camera ← world
+    X = np.asarray(points, dtype=float).reshape(-1, 3)
+    p = np.matmul(X[None], T_cw[:, :3, :3].transpose(0, 2, 1)) + T_cw[:, None, :3, 3]   # (H,P,3)
+    z = p[..., 2]
+    safe = np.where(z > 1e-9, z, 1.0)
+    xn, yn = p[..., 0] / safe, p[..., 1] / safe
+    K = camera.K
+    uv = np.stack([K[0, 0] * xn + K[0, 1] * yn + K[0, 2], K[1, 1] * yn + K[1, 2]], axis=-1)
+    return uv, z
+
+
+def score_poses(points: np.ndarray, T_world_vehicle: np.ndarray, camera: PinholeCamera, sample, cap: float,
+                sigma: float, k: float, min_depth: float = 1.0) -> np.ndarray:
+    """(H,) Σ of squared robust (Cauchy) residuals of the border points for each pose: the cost
+    :func:`~sparseloc.backend.factors.lane_border_error` gives one pose at a time."""
+    uv, z = project_many(points, T_world_vehicle, camera)
+    H, P = z.shape
+    front = z > min_depth
+    uv = np.where(front[..., None], uv, -1e6)
+    c, _ = sample(uv.reshape(-1, 2))
+    c = np.where(front, c.reshape(H, P), cap)
+    r, _ = cauchy_whiten(c / sigma, k)
+    return np.sum(r**2, axis=1)
+
+
+def _distinct(a: np.ndarray, b: np.ndarray, search: SearchConfig) -> bool:
+    e = pose_error(a, b)
+    return abs(e.lat) >= search.distinct_lat_m or abs(np.degrees(e.yaw)) >= search.distinct_yaw_deg
+
+
+def _pick_distinct(order: np.ndarray, poses: np.ndarray, n: int, search: SearchConfig) -> list[int]:
+    picked: list[int] = []
+    for i in order:
+        if all(_distinct(poses[i], poses[j], search) for j in picked):
+            picked.append(int(i))
+            if len(picked) == n:
+                break
+    return picked
+
+
+def visible_cost(points: np.ndarray, T_world_vehicle: np.ndarray, camera: PinholeCamera, cm, sigma: float,
+                 k: float, max_range: float, margin: float, min_depth: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Mean robust (Cauchy) border cost over the points each pose sees, and their number.
+
+    Each of the H poses is scored on *its own* visible subset of the (P,3) candidate points —
+    in front of the camera, within ``max_range`` m (horizontal) of it, projecting at least
+    ``margin`` px inside the image — the set :meth:`MapIndex.visible` gives the local solver
+    from that pose. A common
+    set taken from one pose would favour poses that look where that one looks.
+    Returns (mean (H,), count (H,)); the mean is NaN where a pose sees no point.
+    """
+    T = np.asarray(T_world_vehicle, dtype=float).reshape(-1, 4, 4)
+    uv, z = project_many(points, T, camera)
+    T_wc = T @ camera.T_vehicle_camera.matrix()[None]
+    horiz = np.linalg.norm(np.asarray(points, float)[None, :, :2] - T_wc[:, None, :2, 3], axis=-1)
+    seen = (z > min_depth) & (horiz <= max_range) & camera.inside(uv.reshape(-1, 2), margin).reshape(z.shape)
+    c, _ = cm.sample(np.where(seen[..., None], uv, -1e6).reshape(-1, 2))
+    r, _ = cauchy_whiten(c.reshape(seen.shape) / sigma, k)
+    n = seen.sum(axis=1)
+    total = np.sum(np.where(seen, r**2, 0.0), axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, total / np.maximum(n, 1), np.nan), n
+
+
+def objective(points: np.ndarray, T_world_vehicle: np.ndarray, camera: PinholeCamera, cm, T_start,
+              start_sigma: np.ndarray, config: LocalizerConfig, sigma: float, min_points: int = 5) -> np.ndarray:
+    """(H,) what the single-frame solver minimises, comparable across poses: the mean border
+    cost of :func:`visible_cost` over each pose's own points, times the points the solver lets
+    one image count as (``config.single_frame_effective_points``), plus the start prior's
+    squared Mahalanobis distance (GTSAM's ``Logmap(T_start⁻¹·T)`` whitened by ``start_sigma``).
+    Poses that see fewer than ``min_points`` points get inf."""
+    T = np.asarray(T_world_vehicle, dtype=float).reshape(-1, 4, 4)
+    mean, n = visible_cost(points, T, camera, cm, sigma, config.lane_cauchy_k, config.border_range,
+                           config.image_margin)
+    P0 = as_pose3(T_start)
+    sig = np.maximum(np.asarray(start_sigma, dtype=float).reshape(6), 1e-9)
+    prior = np.array([np.sum((gtsam.Pose3.Logmap(P0.between(as_pose3(t))) / sig) ** 2) for t in T])
+    total = config.single_frame_effective_points * mean + prior
+    return np.where(n >= min_points, total, np.inf)
+
+
+def global_search(index: MapIndex, camera: PinholeCamera, perception: PerceptionOutput, T_start,
+                  start_sigma: np.ndarray, config: LocalizerConfig | None = None,
+                  search: SearchConfig | None = None, ground: bool = False) -> SearchResult:
+    """Localize one image from a start pose known to ``start_sigma`` (6,) [ω rad, v m].
+
+    Steps: the local solver from ``T_start``; hypotheses on :func:`hypothesis_grid` around the
+    start (on the road plane with ``ground``), ranked by :func:`objective` on the
+    ``config.costmap`` cost map with the wide ``coarse_cap``; the best ``refine`` distinct ones
+    refined by :func:`localize_single_frame` (prior ``start_sigma`` at the start); the local
+    solution and the refined ones compared by :func:`objective` on the fine cost map over the
+    border points the start sees.
+
+    Returns a :class:`SearchResult`; with no visible map point the start itself, cost NaN and
+    ``confident`` False.
+    """
+    config = config or LocalizerConfig()
+    search = search or SearchConfig()
+    T0 = as_matrix(T_start)
+    sigma6 = np.asarray(start_sigma, dtype=float).reshape(6)
+    reach = search.span_sigma * float(max(sigma6[3], sigma6[4])) + 2.0
+    near = index.near(camera.T_world_camera(T0)[:2, 3], config.border_range + reach)
+    if not len(near):
+        return SearchResult(T0, float("nan"), np.diag(sigma6**2), False, float("nan"), 0, 0)
+    pts = index.points[np.sort(near)]
+    pts = pts[subsample(len(pts), search.max_points)]
+
+    T_local, _, _ = localize_single_frame(index, camera, perception, T0, config, prior_sigma=sigma6,
+                                          ground=ground)
+    poses = hypothesis_poses(T0, hypothesis_grid(sigma6, search, ground))
+    if ground:
+        plane = index.ground_plane(T0[:2, 3], config.ground_radius)
+        if plane is not None:
+            poses = snap_to_plane(poses, *plane)
+    coarse = build_costmap(perception, config.costmap,
+                           dataclasses.replace(config.costmap_config, cap=search.coarse_cap))
+    scores = objective(pts, poses, camera, coarse, T0, sigma6, config, search.coarse_sigma)
+    picked = _pick_distinct(np.argsort(scores, kind="stable"), poses, search.refine, search)
+
+    refined = [T_local]
+    for i in picked:
+        T, _, _ = localize_single_frame(index, camera, perception, poses[i], config, prior_sigma=sigma6,
+                                        ground=ground)
+        refined.append(T)
+    fine = build_costmap(perception, config.costmap, config.costmap_config)
+    costs = objective(pts, np.stack(refined), camera, fine, T0, sigma6, config, FINE_SIGMA_PX)
+    order = np.argsort(costs, kind="stable")
+    best = int(order[0])
+    rivals = [costs[j] for j in order[1:] if _distinct(refined[best], refined[j], search)]
+    gap = (rivals[0] / max(costs[best], 1e-9)) if rivals else float("inf")
+    cov = _covariance(refined[best], pts, camera, fine, config, sigma6)
+    return SearchResult(refined[best], float(costs[best]), cov, bool(gap >= search.confident_ratio), float(gap),
+                        len(poses), len(pts))
+
+
+def _covariance(T: np.ndarray, pts: np.ndarray, camera: PinholeCamera, cm, config: LocalizerConfig,
+                prior_sigma: np.ndarray) -> np.ndarray:
+    """(6,6) (JᵀJ + Σ_prior⁻¹)⁻¹ of the fine stage's whitened residuals at ``T``."""
+    weight = float(min(1.0, np.sqrt(config.single_frame_effective_points / max(len(pts), 1))))
+    _, J = lane_border_error(as_pose3(T), pts, camera, cm.sample, cm.cap, FINE_SIGMA_PX, config.lane_cauchy_k,
+                             jacobian=True, weight=weight)
+    info = J.T @ J + np.diag(1.0 / np.maximum(prior_sigma, 1e-9) ** 2)
+    return np.linalg.inv(info)
+
+
+__all__ = ["SearchConfig", "SearchResult", "global_search", "hypothesis_grid", "hypothesis_poses", "objective",
+           "project_many", "score_poses", "snap_to_plane", "visible_cost"]

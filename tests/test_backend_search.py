@@ -1,0 +1,127 @@
+"""The global pose search of one image (sparseloc.backend.search): its vectorised pieces against
+the one-pose code, the road-plane snap, and the search against the local solver alone."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sparseloc.backend.factors import ground_error, lane_border_error
+from sparseloc.backend.localizer import LocalizerConfig, localize_single_frame
+from sparseloc.backend.search import (
+    SearchConfig,
+    global_search,
+    hypothesis_grid,
+    hypothesis_poses,
+    project_many,
+    score_poses,
+    snap_to_plane,
+    visible_cost,
+)
+from sparseloc.costmap import CostMapConfig, build_costmap
+from sparseloc.datasets import read_lyft_sequence
+from sparseloc.experiments.single_frame import perturbations, prior_sigma_for
+from sparseloc.geometry import as_pose3, matrices_from_xyz_ypr, pose_error
+from sparseloc.maps import MapIndex
+from sparseloc.maps.lanelet2_io import read_lanelet2
+from sparseloc.sim.city import CityConfig
+from sparseloc.sim.oracle import OraclePerception
+from sparseloc.sim.pipeline import simulate_drive_dataset
+
+CFG = LocalizerConfig(costmap_config=CostMapConfig(scale=0.5))
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "drive"
+    simulate_drive_dataset(out, seed=1, length_km=0.3, city=CityConfig(blocks_x=3, blocks_y=3), progress=False)
+    seq = read_lyft_sequence(out)
+    hd = read_lanelet2(seq.map_path, seq.map_origin)
+    return seq, hd, MapIndex(hd)
+
+
+def test_vectorised_projection_and_score_equal_the_one_pose_code(drive):
+    seq, _, index = drive
+    k = len(seq) // 2
+    per = OraclePerception(seq, index, seed=0)(k, seq.images[k])
+    cm = build_costmap(per, "d+", CFG.costmap_config)
+    T_gt = seq.T_world_vehicle[k]
+    pts = index.visible(T_gt, seq.camera, 45.0).points
+    poses = T_gt[None] @ perturbations(5, 0.8, 4.0, seed=3)
+    uv, z = project_many(pts, poses, seq.camera)
+    scores = score_poses(pts, poses, seq.camera, cm.sample, cm.cap, 4.0, 3.0)
+    for h, T in enumerate(poses):
+        proj = seq.camera.project(pts, T)
+        front = proj.depth > 1.0
+        np.testing.assert_allclose(uv[h][front], proj.uv[front], atol=1e-9)
+        np.testing.assert_allclose(z[h], proj.depth, atol=1e-9)
+        r, _ = lane_border_error(as_pose3(T), pts, seq.camera, cm.sample, cm.cap, 4.0, 3.0)
+        assert scores[h] == pytest.approx(float(np.sum(r**2)), rel=1e-9)
+    mean, n = visible_cost(index.points, poses, seq.camera, cm, 4.0, 3.0, CFG.border_range, CFG.image_margin)
+    for h, T in enumerate(poses):      # each pose on its own visible set, as the local solver takes it
+        own = index.visible(T, seq.camera, max_range=CFG.border_range, margin=CFG.image_margin).points
+        r, _ = lane_border_error(as_pose3(T), own, seq.camera, cm.sample, cm.cap, 4.0, 3.0)
+        assert n[h] == len(own) and mean[h] == pytest.approx(float(np.mean(r**2)), rel=1e-9)
+    assert np.argmin(score_poses(pts, np.concatenate([T_gt[None], poses]), seq.camera, cm.sample, cm.cap,
+                                 4.0, 3.0)) == 0
+
+
+def test_grid_spans_the_start_uncertainty_and_respects_its_cap():
+    sigma = prior_sigma_for(1.0, 7.5)
+    g = hypothesis_grid(sigma, SearchConfig())
+    assert np.any(np.all(g == 0, axis=1))                       # the start itself
+    assert g[:, 1].max() >= 2.5 * sigma[4] - 1e-9 and np.degrees(g[:, 3].max()) >= 2.5 * np.degrees(sigma[2]) - 1e-6
+    assert np.all(g[:, 2] == 0) and np.all(g[:, 5] == 0)         # z and roll are left to the solver
+    small = hypothesis_grid(sigma, SearchConfig(max_hypotheses=200))
+    assert len(small) <= 200 and small[:, 1].max() >= 2.5 * sigma[4] - 0.5
+    assert np.all(hypothesis_grid(sigma, ground=True)[:, 4] == 0)   # pitch from the road plane
+    T = hypothesis_poses(np.eye(4), np.array([[1.0, 2.0, 0, 0.1, 0.0, 0]]))[0]
+    np.testing.assert_allclose(T, matrices_from_xyz_ypr(np.array([[1.0, 2.0, 0]]), np.array([[0.1, 0, 0]]))[0])
+
+
+def test_snap_puts_poses_on_the_plane_and_keeps_their_heading():
+    rng = np.random.default_rng(0)
+    n = np.array([0.05, -0.03, 1.0])
+    n /= np.linalg.norm(n)
+    d = -2.0
+    T = matrices_from_xyz_ypr(rng.normal(size=(6, 3)) * 5, rng.normal(size=(6, 3)) * [1.0, 0.1, 0.1])
+    S = snap_to_plane(T, n, d)
+    for a, b in zip(T, S):
+        e, _ = ground_error(as_pose3(b), n, d)
+        np.testing.assert_allclose(e, 0.0, atol=1e-12)
+        np.testing.assert_allclose(b[:3, :3] @ b[:3, :3].T, np.eye(3), atol=1e-12)
+        ha, hb = a[:3, 0] - (a[:3, 0] @ n) * n, b[:3, 0]
+        assert np.dot(ha / np.linalg.norm(ha), hb) == pytest.approx(1.0)
+
+
+def test_search_recovers_starts_the_local_solver_alone_loses(drive):
+    """Oracle perception, starts ±1 m / ±7.5° off, both on the road plane: the search succeeds
+    (|lat| < 0.5 m, |yaw| < 2.5°) clearly more often than the LM stages alone (measured 31 vs
+    24 of 40), and its ``confident`` flag separates right answers from doubtful ones."""
+    seq, _, index = drive
+    orc = OraclePerception(seq, index, seed=0)
+    ks = np.linspace(10, len(seq) - 10, 40).round().astype(int)
+    D = perturbations(len(ks), 1.0, 7.5, seed=5)
+    prior = prior_sigma_for(1.0, 7.5)
+    ok = {"local": 0, "search": 0}
+    confident_right = confident = 0
+    for i, k in enumerate(ks):
+        per = orc(int(k), seq.images[k])
+        T_gt = seq.T_world_vehicle[k]
+        T_loc, _, _ = localize_single_frame(index, seq.camera, per, T_gt @ D[i], CFG, prior_sigma=prior,
+                                            ground=True)
+        res = global_search(index, seq.camera, per, T_gt @ D[i], prior, CFG, ground=True)
+        for name, T in (("local", T_loc), ("search", res.T_world_vehicle)):
+            e = pose_error(T_gt, T)
+            good = abs(e.lat) < 0.5 and abs(np.degrees(e.yaw)) < 2.5
+            ok[name] += good
+            if name == "search" and res.confident:
+                confident += 1
+                confident_right += good
+        assert res.covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(res.covariance) > 0)
+        assert res.hypotheses > 100 and res.points > 0
+    assert ok["search"] >= ok["local"] + 4, ok
+    assert ok["search"] >= 29, ok
+    # the flag means something: confident answers are right far more often than the others
+    assert confident >= 15 and confident_right >= 0.9 * confident, (confident_right, confident)
+    assert (ok["search"] - confident_right) / max(len(ks) - confident, 1) < 0.75, (ok, confident_right, confident)
