@@ -3,6 +3,8 @@ the one-pose code, the road-plane snap, and the search against the local solver 
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -125,3 +127,52 @@ def test_search_recovers_starts_the_local_solver_alone_loses(drive):
     # the flag means something: confident answers are right far more often than the others
     assert confident >= 15 and confident_right >= 0.9 * confident, (confident_right, confident)
     assert (ok["search"] - confident_right) / max(len(ks) - confident, 1) < 0.75, (ok, confident_right, confident)
+
+
+def test_single_frame_command_reports_what_an_independent_loop_measures(drive, tmp_path):
+    """`sparseloc single-frame --json` with the paper's protocol (local solver, no road plane)
+    against a loop written here: the same starts, the success counted from the poses."""
+    from click.testing import CliRunner
+
+    from sparseloc.cli import main
+
+    seq, _, index = drive
+    r = CliRunner().invoke(main, ["single-frame", "--sequence", str(seq.root), "--oracle", "--noise", "0.5", "2.5",
+                                  "--trials", "12", "--frames", "6", "--method", "local", "--no-ground",
+                                  "--seed", "4", "--json", "--threads", "1"])
+    assert r.exit_code == 0, r.output
+    got = json.loads(r.output.strip().splitlines()[-1])
+    ks = sorted(set(np.linspace(0, len(seq) - 1, 6).round().astype(int).tolist()))
+    orc = OraclePerception(seq, index, seed=4)
+    per = {k: orc(k, seq.images[k]) for k in ks}
+    D = perturbations(12, 0.5, 2.5, seed=4)
+    good, lat = [], []
+    for i in range(12):
+        k = ks[i % len(ks)]
+        T, _, _ = localize_single_frame(index, seq.camera, per[k], seq.T_world_vehicle[k] @ D[i], LocalizerConfig(),
+                                        prior_sigma=prior_sigma_for(0.5, 2.5))
+        e = np.linalg.inv(seq.T_world_vehicle[k]) @ T
+        yaw = np.degrees(np.arctan2(e[1, 0], e[0, 0]))
+        good.append(abs(e[1, 3]) < 0.5 and abs(yaw) < 2.5)
+        if good[-1]:
+            lat.append(abs(e[1, 3]))
+    assert got["frames"] == len(ks) and got["trials"] == 12 and got["method"] == "local" and not got["ground"]
+    assert got["success_rate"] == pytest.approx(np.mean(good))
+    assert got["lat"] == pytest.approx(np.mean(lat), rel=1e-6)
+    assert got["median_seconds"] > 0
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--noise", "0", "5"], "--noise must be two positive numbers"),
+    (["--noise", "1", "5", "--trials", "0"], "--trials must be at least 1"),
+    (["--noise", "1", "5", "--checkpoint", "x.pt"], "choose one perception"),
+])
+def test_single_frame_command_refuses_bad_input(drive, args, message):
+    from click.testing import CliRunner
+
+    from sparseloc.cli import main
+
+    seq, _, _ = drive
+    r = CliRunner().invoke(main, ["single-frame", "--sequence", str(seq.root), "--oracle", *args])
+    assert r.exit_code != 0 and message in r.output, r.output
+    assert "Traceback" not in r.output

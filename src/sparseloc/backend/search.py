@@ -70,7 +70,9 @@ class SearchConfig:
     distinct_yaw_deg: float = 2.0  # this far in yaw, are distinct
     confident_ratio: float = 1.3  # confident when the second-best distinct cost ≥ ratio × best
     max_points: int = 2000        # candidate map points (each pose scores those it sees)
+    coarse_points: int = 600      # of them, for ranking the grid
     search_lon: bool = False      # longitudinal offsets too (one image rarely observes them)
+    search_pitch: bool = False    # pitch offsets too, without ground (the LM stages find pitch well)
 
 
 @dataclass(frozen=True)
@@ -116,7 +118,7 @@ def hypothesis_grid(start_sigma: np.ndarray, search: SearchConfig = SearchConfig
     steps = np.array([search.lon_step_m, search.lat_step_m, np.radians(search.yaw_step_deg),
                       np.radians(search.pitch_step_deg)])
     sig = np.array([s[3], s[4], s[2], s[1]])
-    use = [search.search_lon, True, True, not ground]
+    use = [search.search_lon, True, True, search.search_pitch and not ground]
     grow = 1.0
     while True:
         axes = [_axis(sg, search.span_sigma, st * grow) if u else np.zeros(1)
@@ -269,7 +271,8 @@ def global_search(index: MapIndex, camera: PinholeCamera, perception: Perception
             poses = snap_to_plane(poses, *plane)
     coarse = build_costmap(perception, config.costmap,
                            dataclasses.replace(config.costmap_config, cap=search.coarse_cap))
-    scores = objective(pts, poses, camera, coarse, T0, sigma6, config, search.coarse_sigma)
+    few = pts[subsample(len(pts), search.coarse_points)]
+    scores = objective(few, poses, camera, coarse, T0, sigma6, config, search.coarse_sigma)
     picked = _pick_distinct(np.argsort(scores, kind="stable"), poses, search.refine, search)
 
     refined = [T_local]

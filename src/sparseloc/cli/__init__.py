@@ -270,11 +270,75 @@ def localize_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, backen
     click.echo(f"results in {out}")
 
 
+@main.command("single-frame")
+@click.option("--sequence", "sequence", required=True, metavar="DIR",
+              help="Lyft-format sequence with ground-truth ego poses (real, or from `sparseloc simulate drive`).")
+@click.option("--map", "map_path", default=None, metavar="MAP",
+              help="HD map (Lanelet2 .osm, Lyft semantic_map.pb, Argoverse 2 JSON); default: the sequence's map.osm.")
+@origin_option
+@click.option("--oracle", is_flag=True, help="Perception from the simulator's ground truth (degraded like a network).")
+@click.option("--checkpoint", default=None, metavar="CKPT",
+              help="Network checkpoint (default: the shipped one).")
+@click.option("--costmap", type=click.Choice(["d", "d+"], case_sensitive=False), default="d+", show_default=True,
+              help="Lane-border cost map: the paper's D or the uncertainty-aware D+.")
+@click.option("--noise", nargs=2, type=float, required=True, metavar="M DEG",
+              help="Start error: uniform ±M metres on lon, lat, z and ±DEG degrees on yaw, pitch, roll.")
+@click.option("--trials", default=200, show_default=True, help="Trials (cycling through evenly spaced frames).")
+@click.option("--frames", type=int, default=None, help="Frames the trials cycle through (default: as many as trials).")
+@click.option("--method", type=click.Choice(["search", "local"], case_sensitive=False), default="search",
+              show_default=True, help="search: global pose search, then the local solver; local: the paper's "
+                                      "solver from the start alone.")
+@click.option("--no-ground", is_flag=True, help="Lane borders only, as the paper's Table I (no road-plane factor).")
+@click.option("--seed", default=0, show_default=True, help="Seed of the starts and of the oracle's errors.")
+@click.option("--json", "as_json", is_flag=True, help="Print the result as one JSON object.")
+@threads_option
+def single_frame_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, noise, trials, frames, method,
+                     no_ground, seed, as_json) -> None:
+    """Single-image localization trials (the paper's Table I) on any sequence.
+
+    \b
+    Each trial starts from a ground-truth pose perturbed by --noise and localizes that one
+    image in the map (lane borders; the road plane unless --no-ground). Prints the success
+    rate (final |lat| < 0.5 m and |yaw| < 2.5 deg), the mean errors of the successes per axis,
+    and the median time per trial. The paper's protocol: --method local --no-ground.
+    """
+    import json
+
+    from ..experiments.single_frame import SingleFrameOptions, single_frame_job
+    from ..perception import DEFAULT_CHECKPOINT
+
+    if oracle and checkpoint is not None:
+        raise click.UsageError("choose one perception: --oracle or --checkpoint CKPT")
+    if not oracle and checkpoint is None:
+        if not DEFAULT_CHECKPOINT.is_file():
+            raise InputError(DEFAULT_CHECKPOINT, "no network ships with this installation: "
+                                                 "pass --checkpoint CKPT or --oracle")
+        checkpoint = str(DEFAULT_CHECKPOINT)
+    opts = SingleFrameOptions(sequence, "oracle" if oracle else checkpoint, noise[0], noise[1], map_path=map_path,
+                              origin=origin, costmap=costmap, trials=trials, seed=seed, method=method.lower(),
+                              ground=not no_ground, frames=frames)
+    r = single_frame_job(opts, progress=not as_json)
+    if as_json:
+        click.echo(json.dumps(r))
+        return
+    click.echo(f"±{r['noise_m']:g} m / ±{r['noise_deg']:g} deg  {r['costmap']}  {r['method']}"
+               f"{'' if r['ground'] else ' (no ground)'}: success {100 * r['success_rate']:.1f} % of "
+               f"{r['trials']} trials over {r['frames']} frames")
+    click.echo(f"mean error of the successes: lat {r['lat']:.3f} m  z {r['z']:.3f} m  yaw {r['yaw']:.3f} deg  "
+               f"pitch {r['pitch']:.3f} deg  roll {r['roll']:.3f} deg")
+    click.echo(f"median time per trial: {1000 * r['median_seconds']:.0f} ms")
+
+
 def _reproduce(out, quick, seed, checkpoint) -> None:
     from pathlib import Path
 
-    from ..experiments.reproduce import (ReproduceConfig, calibration_markdown, reproduce, table1_markdown,
-                                       table2_markdown)
+    from ..experiments.reproduce import (
+        ReproduceConfig,
+        calibration_markdown,
+        reproduce,
+        table1_markdown,
+        table2_markdown,
+    )
 
     checked_out(out)
     cfg = (ReproduceConfig.quick_run(seed=seed, checkpoint=checkpoint) if quick
@@ -324,7 +388,7 @@ def demo_cmd(out, seed) -> None:
 
 
 # the commands of the other modules register themselves on ``main``
-from . import perception_commands, simulate_commands  # noqa: E402,F401
+from . import perception_commands, simulate_commands  # noqa: F401
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

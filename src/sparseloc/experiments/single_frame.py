@@ -1,19 +1,29 @@
-"""Single-image localization trials (the paper's Table I).
+"""Single-image localization trials (the paper's Table I) and ``sparseloc single-frame``.
 
 Each trial starts from a ground-truth pose perturbed by uniform noise — ±noise_m on lon, lat and
 z, ±noise_deg on yaw, pitch and roll, in the vehicle frame — and relocalizes the image with lane
 borders only. Success: final |lat| < 0.5 m and |yaw| < 2.5°. Errors are averaged over successes.
+
+``method="local"`` is the paper's solver (Levenberg–Marquardt from the start,
+:func:`~sparseloc.backend.localizer.localize_single_frame`); ``method="search"`` puts the global
+search of :mod:`sparseloc.backend.search` in front of it. ``ground`` adds the map's road plane.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from ..backend.localizer import LocalizerConfig, localize_single_frame
+from ..backend.search import global_search
+from ..errors import InputError
 from ..geometry import matrices_from_xyz_ypr, pose_error
+
+METHODS = ("search", "local")
 
 SUCCESS_LAT_M = 0.5
 SUCCESS_YAW_DEG = 2.5
@@ -54,10 +64,14 @@ def prior_sigma_for(noise_m: float, noise_deg: float) -> np.ndarray:
 
 def single_frame_trials(frames, index, camera, config: LocalizerConfig, noise_m: float, noise_deg: float,
                         trials: int, seed: int = 0, progress: bool = False,
-                        log: list | None = None) -> TrialSummary:
+                        log: list | None = None, method: str = "local", ground: bool = False,
+                        seconds: list | None = None) -> TrialSummary:
     """Run ``trials`` relocalizations over ``frames`` (list of (T_gt (4,4), PerceptionOutput)),
     cycling through the frames; returns the Table I row. With ``log`` every trial is appended
-    to it as a dict (frame, points, success, and the ground-truth, start and final poses)."""
+    to it as a dict (frame, points, success, and the ground-truth, start and final poses); with
+    ``seconds`` the wall time of each trial. ``method``: one of :data:`METHODS`."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     D = perturbations(trials, noise_m, noise_deg, seed)
     prior = prior_sigma_for(noise_m, noise_deg)
     name = "D+" if config.costmap == "d+" else "D"
@@ -66,7 +80,14 @@ def single_frame_trials(frames, index, camera, config: LocalizerConfig, noise_m:
                   disable=not progress, leave=False):
         T_gt, per = frames[i % len(frames)]
         T_start = T_gt @ D[i]
-        T, _, n = localize_single_frame(index, camera, per, T_start, config, prior_sigma=prior)
+        t0 = time.perf_counter()
+        if method == "search":
+            res = global_search(index, camera, per, T_start, prior, config, ground=ground)
+            T, n = res.T_world_vehicle, res.points
+        else:
+            T, _, n = localize_single_frame(index, camera, per, T_start, config, prior_sigma=prior, ground=ground)
+        if seconds is not None:
+            seconds.append(time.perf_counter() - t0)
         e = pose_error(T_gt, T)
         good = bool(n > 0 and abs(e.lat) < SUCCESS_LAT_M and abs(np.degrees(e.yaw)) < SUCCESS_YAW_DEG)
         ok.append(good)
@@ -81,3 +102,67 @@ def single_frame_trials(frames, index, camera, config: LocalizerConfig, noise_m:
     mean = E.mean(axis=0) if len(E) else np.full(6, np.nan)
     return TrialSummary(noise_m, noise_deg, name, trials, float(np.mean(ok)), float(mean[1]),
                         float(mean[2]), float(mean[3]), float(mean[4]), float(mean[5]))
+
+
+@dataclass(frozen=True)
+class SingleFrameOptions:
+    """What ``sparseloc single-frame`` is asked for (see its ``--help``)."""
+
+    sequence: str | Path
+    perception: str | Path            # "oracle" or a checkpoint path
+    noise_m: float
+    noise_deg: float
+    map_path: str | Path | None = None
+    origin: object = None             # a GeoOrigin, or None for the frame rule
+    costmap: str = "d+"
+    trials: int = 200
+    seed: int = 0
+    method: str = "search"
+    ground: bool = True
+    frames: int | None = None         # images the trials cycle through (default: min(trials, len))
+
+
+def single_frame_job(opts: SingleFrameOptions, progress: bool = False) -> dict:
+    """Table I on one Lyft-format sequence: read it and its map, perceive evenly spaced frames,
+    run the trials. Returns the summary (the :class:`TrialSummary` fields, ``method``,
+    ``ground``, ``frames``, ``median_seconds`` per trial).
+
+    Raises:
+        InputError: bad sequence, map or checkpoint, a sequence without ground-truth poses,
+            non-positive noise or trials.
+    """
+    from ..datasets import read_lyft_sequence
+    from ..maps import MapIndex, read_map
+    from ..run import NetworkPerception, oracle_index
+    from ..sim.oracle import OraclePerception
+
+    if not (opts.noise_m > 0 and opts.noise_deg > 0):
+        raise InputError(None, f"--noise must be two positive numbers (m, deg), got {opts.noise_m} {opts.noise_deg}")
+    if opts.trials < 1:
+        raise InputError(None, f"--trials must be at least 1, got {opts.trials}")
+    if opts.method not in METHODS:
+        raise InputError(None, f"--method must be one of {', '.join(METHODS)}, got {opts.method!r}")
+    seq = read_lyft_sequence(opts.sequence)
+    if seq.T_world_vehicle is None:
+        raise InputError(opts.sequence, "the sequence has no ground-truth ego poses: single-image "
+                                        "trials start from perturbed true poses")
+    mp = opts.map_path or seq.map_path
+    if mp is None:
+        raise InputError(opts.sequence, "no map.osm in the sequence: pass --map MAP")
+    hd, _ = read_map(mp, opts.origin, seq.map_origin)
+    index = MapIndex(hd)
+    oracle = str(opts.perception) == "oracle"
+    perceive = (OraclePerception(seq, oracle_index(seq, index, opts.origin), seed=opts.seed) if oracle
+                else NetworkPerception(opts.perception, camera_hw=(seq.camera.height, seq.camera.width)))
+    n = min(opts.frames or opts.trials, len(seq))
+    ks = sorted(set(np.linspace(0, len(seq) - 1, n).round().astype(int).tolist()))
+    frames = [(seq.T_world_vehicle[k], perceive(k, seq.images[k]))
+              for k in tqdm(ks, desc="perception", unit="frame", disable=not progress, leave=False)]
+    cfg = LocalizerConfig(costmap=opts.costmap.lower())
+    seconds: list[float] = []
+    row = single_frame_trials(frames, index, seq.camera, cfg, opts.noise_m, opts.noise_deg, opts.trials,
+                              seed=opts.seed, progress=progress, method=opts.method, ground=opts.ground,
+                              seconds=seconds)
+    return {**row.as_dict(), "method": opts.method, "ground": opts.ground, "frames": len(frames),
+            "perception": "oracle" if oracle else str(opts.perception),
+            "median_seconds": float(np.median(seconds))}
