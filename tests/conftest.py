@@ -1,4 +1,4 @@
-"""Shared fixtures: a small Lanelet2 map the tests build themselves."""
+"""Shared fixtures: a small Lanelet2 map the tests build themselves, and a short simulated drive."""
 
 from __future__ import annotations
 
@@ -74,3 +74,19 @@ def fixture_osm(tmp_path, fixture_map):
     from sparseloc.maps import write_lanelet2
 
     return write_lanelet2(fixture_map, tmp_path / "fixture.osm")
+
+
+@pytest.fixture(scope="session")
+def drive(tmp_path_factory):
+    """A 0.3 km simulated drive in a 3×3-block city (seed 1): (Sequence, HdMap, MapIndex)."""
+    from sparseloc.datasets import read_lyft_sequence
+    from sparseloc.maps import MapIndex
+    from sparseloc.maps.lanelet2_io import read_lanelet2
+    from sparseloc.sim.city import CityConfig
+    from sparseloc.sim.pipeline import simulate_drive_dataset
+
+    out = tmp_path_factory.mktemp("sim") / "drive"
+    simulate_drive_dataset(out, seed=1, length_km=0.3, city=CityConfig(blocks_x=3, blocks_y=3), progress=False)
+    seq = read_lyft_sequence(out)
+    hd = read_lanelet2(seq.map_path, seq.map_origin)
+    return seq, hd, MapIndex(hd)

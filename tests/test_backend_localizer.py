@@ -8,24 +8,12 @@ import pytest
 
 from sparseloc.backend.localizer import Localizer, LocalizerConfig
 from sparseloc.costmap import CostMapConfig
-from sparseloc.datasets import read_lyft_sequence
-from sparseloc.maps import MapIndex, TrafficLight, read_lanelet2
+from sparseloc.maps import MapIndex, TrafficLight
 from sparseloc.run import localize_sequence
 from sparseloc.sim.oracle import OraclePerception
 from sparseloc.sim.city import CityConfig
-from sparseloc.sim.pipeline import simulate_drive_dataset
 
 CFG = LocalizerConfig(costmap_config=CostMapConfig(scale=0.5))
-
-
-@pytest.fixture(scope="module")
-def drive(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sim") / "drive"
-    simulate_drive_dataset(out, seed=1, length_km=0.3, city=CityConfig(blocks_x=3, blocks_y=3),
-                           progress=False)
-    seq = read_lyft_sequence(out)
-    hd = read_lanelet2(seq.map_path, seq.map_origin)
-    return seq, hd, MapIndex(hd)
 
 
 def test_oracle_localization_is_much_better_than_odometry(drive):

@@ -21,25 +21,11 @@ from sparseloc.backend.search import (
     visible_cost,
 )
 from sparseloc.costmap import CostMapConfig, build_costmap
-from sparseloc.datasets import read_lyft_sequence
 from sparseloc.experiments.single_frame import perturbations, prior_sigma_for
 from sparseloc.geometry import as_pose3, matrices_from_xyz_ypr, pose_error
-from sparseloc.maps import MapIndex
-from sparseloc.maps.lanelet2_io import read_lanelet2
-from sparseloc.sim.city import CityConfig
 from sparseloc.sim.oracle import OraclePerception
-from sparseloc.sim.pipeline import simulate_drive_dataset
 
 CFG = LocalizerConfig(costmap_config=CostMapConfig(scale=0.5))
-
-
-@pytest.fixture(scope="module")
-def drive(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sim") / "drive"
-    simulate_drive_dataset(out, seed=1, length_km=0.3, city=CityConfig(blocks_x=3, blocks_y=3), progress=False)
-    seq = read_lyft_sequence(out)
-    hd = read_lanelet2(seq.map_path, seq.map_origin)
-    return seq, hd, MapIndex(hd)
 
 
 def test_vectorised_projection_and_score_equal_the_one_pose_code(drive):

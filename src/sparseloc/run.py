@@ -21,6 +21,8 @@ import numpy as np
 from tqdm import tqdm
 
 from .backend.localizer import BACKENDS, DEFAULT_PRIOR_SIGMA, Localizer, LocalizerConfig, localize_single_frame
+from .backend.search import FINE_SIGMA_PX, check_lane, global_search, objective
+from .costmap import build_costmap
 from .datasets import read_lyft_sequence, sequence_odometry, step_sigmas
 from .datasets.sequence import Odometry, Sequence
 from .errors import FrameError, InputError, Interrupted, LocalizationError
@@ -33,6 +35,44 @@ from .sim.oracle import GROUNDTRUTH, OraclePerception
 
 NO_MAP_WARN_FRAMES = 25       # frames in a row without a map factor before the run warns (5 s at 5 Hz)
 OVERLAP_CHECK_M = 50.0        # m of the dead-reckoned start that must lie on the map's roads
+
+
+@dataclass(frozen=True)
+class RecoveryConfig:
+    """Starting from a poor fix and noticing a lost lane (see :func:`localize_sequence_multi`).
+
+    ``init_frames``: frames the start's global search may use when one is not confident.
+    The lane check (:func:`~sparseloc.backend.search.check_lane`) runs every ``check_every``
+    frames with perception from frame ``check_from`` on; ``strikes`` disagreeing checks in a row
+    re-initialise the pose graph at the search's pose (``check_every = 0``: no checks)."""
+
+    init_frames: int = 5
+    check_every: int = 5
+    check_from: int = 10
+    strikes: int = 2
+    lat_sigma_m: float = 1.8
+    min_shift_m: float = 2.0
+    ratio: float = 3.0
+
+
+def gnss_noise(sigma_m: float, sigma_deg: float) -> np.ndarray:
+    """(6,) [ω rad, v m] sigmas of a GNSS-grade start: ``sigma_m`` on lon and lat, ``sigma_deg``
+    on yaw; height, pitch and roll as the default start (DEFAULT_PRIOR_SIGMA / 2)."""
+    s = DEFAULT_PRIOR_SIGMA / 2
+    return np.array([s[0], s[1], np.radians(sigma_deg), sigma_m, sigma_m, s[5]])
+
+
+def inject_jump(odo: Odometry, t: float, dx: float, dy: float) -> Odometry:
+    """A copy of ``odo`` whose step ending at time ``t`` moved ``dx`` m further forward and
+    ``dy`` m further left (a test of the lost-lane recovery: the odometry teleports the car)."""
+    i = int(np.argmin(np.abs(odo.t_to - t)))
+    if abs(odo.t_to[i] - t) > 1e-6:
+        raise InputError(None, f"--inject-jump: no odometry step ends at t = {t:.3f} s")
+    deltas = odo.deltas.copy()
+    J = np.eye(4)
+    J[:2, 3] = dx, dy
+    deltas[i] = deltas[i] @ J
+    return dataclasses.replace(odo, deltas=deltas)
 
 
 class NetworkPerception:
@@ -64,6 +104,7 @@ class LocalizationResult:
     skipped_frames: tuple[int, ...] = ()   # frames whose input was unusable (localized by odometry)
     frames_without_map: int = 0            # frames with perception that added no map factor
     rejected_lights: int = 0               # light associations refused by the innovation gate
+    reinitialisations: tuple[dict, ...] = ()   # {frame, t, reason} of each re-initialisation
 
 
 def initial_pose(seq: Sequence, seed: int = 0, init_noise: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -132,7 +173,9 @@ def localize_sequence(seq: Sequence, hd, perception: Callable[[int, Path], Perce
                       init_noise: np.ndarray | None = None, progress: bool = True,
                       blackout: tuple[float, float] | None = None,
                       index: MapIndex | None = None, skip_bad_frames: bool = False,
-                      check_overlap: bool = True) -> LocalizationResult:
+                      check_overlap: bool = True, search_start: bool = False,
+                      recovery: RecoveryConfig | None = None,
+                      jump: tuple[int, float, float] | None = None) -> LocalizationResult:
     """Localize every frame of ``seq`` in ``hd``.
 
     Args:
@@ -145,6 +188,7 @@ def localize_sequence(seq: Sequence, hd, perception: Callable[[int, Path], Perce
         skip_bad_frames: a frame whose perception input is unusable (``InputError``: corrupt or
             missing image, wrong size) is localized by odometry alone, with a warning on stderr,
             and listed in ``skipped_frames``; without it the run stops there.
+        search_start, recovery, jump: see :func:`localize_sequence_multi`.
     Raises:
         FrameError: a frame's input is unusable (without ``skip_bad_frames``).
         LocalizationError: the pose graph became singular.
@@ -154,7 +198,8 @@ def localize_sequence(seq: Sequence, hd, perception: Callable[[int, Path], Perce
     return localize_sequence_multi(seq, hd, perception, {"estimate": config}, seed=seed,
                                    init_noise=init_noise, progress=progress, blackout=blackout,
                                    index=index, skip_bad_frames=skip_bad_frames,
-                                   check_overlap=check_overlap)["estimate"]
+                                   check_overlap=check_overlap, search_start=search_start,
+                                   recovery=recovery, jump=jump)["estimate"]
 
 
 def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path], PerceptionOutput] | None,
@@ -165,7 +210,9 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
                             on_frame: Callable[[int, PerceptionOutput | None], None] | None = None,
                             relocalize_first: bool = True,
                             skip_bad_frames: bool = False,
-                            check_overlap: bool = True) -> dict[str, LocalizationResult]:
+                            check_overlap: bool = True, search_start: bool = False,
+                            recovery: RecoveryConfig | None = None,
+                            jump: tuple[int, float, float] | None = None) -> dict[str, LocalizationResult]:
     """Several localizers over one pass of the perception (each frame's perception runs once).
 
     Every localizer starts from the same noisy prior and gets the same odometry, so the results
@@ -181,18 +228,31 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
     warning goes to stderr (once) when :data:`NO_MAP_WARN_FRAMES` frames in a row add no map
     factor; ``frames_without_map`` counts all such frames. Ctrl-C (or SIGTERM turned into
     KeyboardInterrupt) raises :class:`~sparseloc.errors.Interrupted` with the frames done.
+
+    ``search_start``: align the prior by the global search
+    (:func:`~sparseloc.backend.search.global_search`, the start's uncertainty ``init_noise``)
+    instead of the local solver — for a GNSS-grade start metres and degrees off; when the first
+    image is not ``confident``, the next ones (``recovery.init_frames``, their poses carried back
+    to the first by the odometry) are tried and the most confident kept. ``recovery``: the lost-lane
+    check (:class:`RecoveryConfig`; None: none). ``jump``: ``(frame, dx, dy)`` adds a teleport to
+    the odometry step ending at that frame (:func:`inject_jump`, a test).
     """
     if seq.T_world_vehicle is None:
         raise InputError(seq.root, "no ground-truth poses: an initial pose is needed (not supported yet)")
     if not configs:
         raise ValueError("no localizer configs")
     odo, model, emulated = sequence_odometry(seq, seed)
+    if jump is not None:
+        if not 0 < jump[0] < len(seq):
+            raise InputError(None, f"--inject-jump: frame {jump[0]} is not in 1 … {len(seq) - 1}")
+        odo = inject_jump(odo, float(seq.timestamps[jump[0]]), jump[1], jump[2])
     sig = step_sigmas(odo, model)
     T0, noise_sigma = initial_pose(seq, seed, init_noise)
+    rec = recovery or RecoveryConfig(check_every=0)
     index = index or MapIndex(hd)
     prior_sigma = np.maximum(noise_sigma, 1e-3) * 2
     N = len(seq)
-    if perception is not None and check_overlap:
+    if perception is not None and check_overlap and not search_start:
         problem = map_overlap_problem(index, seq, T0, odo, next(iter(configs.values())))
         if problem:
             raise InputError(None, problem)
@@ -200,6 +260,8 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
                   np.zeros(N)) for name in configs}
     no_map = {name: np.zeros(N, bool) for name in configs}
     rejected = {name: np.zeros(N, int) for name in configs}
+    reinits: dict[str, list[dict]] = {name: [] for name in configs}
+    strikes: dict[str, list] = {name: [] for name in configs}   # the disagreeing lane checks in a row
     warned: set[str] = set()
     skipped: list[int] = []
 
@@ -212,10 +274,15 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
                                          scale[:n].copy() if configs[name].estimate_scale else None,
                                          yaw_bias[:n].copy() if configs[name].estimate_yaw_bias else None,
                                          tuple(k for k in skipped if k < n), int(no_map[name][:n].sum()),
-                                         int(rejected[name][:n].sum()))
+                                         int(rejected[name][:n].sum()),
+                                         tuple(r for r in reinits[name] if r["frame"] < n))
                 for name, (poses, covs, npts, nl, scale, yaw_bias) in out.items()}
 
+    early: dict[int, PerceptionOutput | None] = {}   # frames the start's search perceived
+
     def perceive(k: int) -> PerceptionOutput | None:
+        if k in early:
+            return early.pop(k)
         try:
             return perception(k, seq.images[k])
         except InputError as e:
@@ -226,15 +293,23 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
             return None
 
     first = perceive(0) if (perception is not None and relocalize_first) else None
+    step_of = {round(float(t), 6): i for i, t in enumerate(odo.t_to)}   # odometry steps by the frame they end at
     locs = {}
     for name, cfg in configs.items():
         locs[name] = Localizer(hd, seq.camera, cfg, index)
-        start = T0
-        if first is not None:   # align the prior with the first image (single-image solver)
+        start, sigma = T0, prior_sigma
+        if first is not None and search_start:
+            start, confident = _searched_start(index, seq, cfg, first, T0, noise_sigma, odo, step_of,
+                                               rec.init_frames,
+                                               lambda k: early.setdefault(k, perception(k, seq.images[k])))
+            sigma = DEFAULT_PRIOR_SIGMA if confident else prior_sigma
+            if check_overlap and not locs.keys() - {name}:   # the drive must overlap the map from the found start
+                problem = map_overlap_problem(index, seq, start, odo, cfg)
+                if problem:
+                    raise InputError(None, problem)
+        elif first is not None:   # align the prior with the first image (single-image solver)
             start = localize_single_frame(index, seq.camera, first, T0, cfg, prior_sigma=prior_sigma / 2)[0]
-        locs[name].initialize(seq.timestamps[0], start, prior_sigma)
-    # odometry steps by the frame they end at
-    step_of = {round(float(t), 6): i for i, t in enumerate(odo.t_to)}
+        locs[name].initialize(seq.timestamps[0], start, sigma)
     t0 = seq.timestamps[0]
     k = 0
     try:
@@ -256,6 +331,9 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
                     raise LocalizationError(f"{name}: the pose graph became singular at frame {k} "
                                             f"(t = {t:.2f} s): {str(e).strip().splitlines()[0]}",
                                             results(k) if k > 0 else None) from None
+                if p is not None and rec.check_every and k >= rec.check_from and (
+                        k % rec.check_every == 0 or strikes[name]):
+                    est = _lane_check(index, seq.camera, loc, est, p, t, k, rec, strikes, reinits, name, float(t0))
                 poses, covs, npts, nl, scale, yaw_bias = out[name]
                 poses[k], covs[k], npts[k], nl[k] = est.pose, est.covariance, est.border_points, est.lights
                 scale[k], yaw_bias[k] = loc.scale, loc.yaw_bias
@@ -271,6 +349,78 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
     except KeyboardInterrupt:
         raise Interrupted(k, results(k) if k > 0 else None) from None
     return results(N)
+
+
+def _lane_check(index: MapIndex, camera, loc: Localizer, est, p: PerceptionOutput, t: float, k: int,
+                rec: RecoveryConfig, strikes: dict, reinits: dict, name: str, t0: float):
+    """One lost-lane check of frame ``k``. A disagreement proposes a pose; the next frames with
+    perception test that pose, carried on by the window's own motion, until ``rec.strikes``
+    checks in a row agree (then ``loc`` is re-initialised there) or one does not (the proposal
+    is dropped). Returns the frame's estimate (the re-initialised one if so)."""
+    pending = strikes[name]                 # [(T_window, T_proposed)] of the checks in a row
+    T_cand = None
+    if pending:                             # the proposal moved as the window moved since
+        T_prev_window, T_prev_alt = pending[-1]
+        T_cand = est.pose @ np.linalg.inv(T_prev_window) @ T_prev_alt
+    chk = check_lane(index, camera, p, est.pose, loc.config, lat_sigma_m=rec.lat_sigma_m,
+                     min_shift_m=rec.min_shift_m, ratio=rec.ratio, ground=loc.config.ground_sigma is not None,
+                     T_candidate=T_cand)
+    if not chk.disagrees:
+        pending.clear()
+        return est
+    pending.append((est.pose, chk.T_world_vehicle))
+    if len(pending) < rec.strikes:
+        return est
+    reinits[name].append({"frame": k, "t": round(t - t0, 3), "reason": (
+        f"lane check: the image fits a pose {chk.shift_m:+.2f} m beside the window's "
+        f"{chk.ratio:.1f}x better, {len(pending)} checks in a row")})
+    pending.clear()
+    loc.initialize(t, chk.T_world_vehicle, DEFAULT_PRIOR_SIGMA, keep_estimates=True)
+    return loc.step(t, p, None)
+
+
+def _searched_start(index: MapIndex, seq: Sequence, cfg: LocalizerConfig, first: PerceptionOutput, T0: np.ndarray,
+                    noise_sigma: np.ndarray, odo: Odometry, step_of: dict, frames: int,
+                    perceive: Callable[[int], PerceptionOutput | None]) -> tuple[np.ndarray, bool]:
+    """The first frame's pose from the global search over up to ``frames`` images.
+
+    Frame j's search starts at the prior carried forward by the odometry. The first confident
+    one is kept; else every frame's result, carried back to the first frame, is scored on all
+    the frames searched (the sum of their :func:`~sparseloc.backend.search.objective`) and the
+    least kept: one image may fit a neighbouring lane, a few seldom all do. Returns (pose,
+    confident)."""
+    ground = cfg.ground_sigma is not None
+    T_0j = np.eye(4)         # first frame → frame j, by the odometry
+    seen: list[tuple[PerceptionOutput, np.ndarray]] = []      # (perception, T_0j) of the frames searched
+    candidates: list[np.ndarray] = []
+    for j in range(min(frames, len(seq))):
+        if j > 0:
+            i = step_of.get(round(float(seq.timestamps[j]), 6))
+            if i is None:
+                break
+            T_0j = T_0j @ odo.deltas[i]
+        p = first if j == 0 else perceive(j)
+        if p is None:
+            continue
+        res = global_search(index, seq.camera, p, T0 @ T_0j, noise_sigma, cfg, ground=ground)
+        if not np.isfinite(res.cost):
+            continue
+        if res.confident:
+            return res.T_world_vehicle @ np.linalg.inv(T_0j), True
+        seen.append((p, T_0j.copy()))
+        candidates.append(res.T_world_vehicle @ np.linalg.inv(T_0j))
+    if not candidates:
+        return T0, False
+    total = np.zeros(len(candidates))
+    C = np.stack(candidates)
+    for p, T in seen:
+        fine = build_costmap(p, cfg.costmap, cfg.costmap_config)
+        Tj = C @ T[None]
+        near = index.near(seq.camera.T_world_camera(T0 @ T)[:2, 3], cfg.border_range + 10.0)
+        pts = index.points[np.sort(near)]
+        total += np.nan_to_num(objective(pts, Tj, seq.camera, fine, T0 @ T, noise_sigma, cfg, FINE_SIGMA_PX),
+                               nan=np.inf, posinf=1e9)
+    return candidates[int(np.argmin(total))], False
 
 
 def write_results(out: Path, seq: Sequence, res: LocalizationResult, extra: dict | None = None) -> dict:
@@ -300,6 +450,7 @@ def write_results(out: Path, seq: Sequence, res: LocalizationResult, extra: dict
     metrics["skipped_frames"] = [int(k) for k in res.skipped_frames]
     metrics["frames_without_map"] = int(res.frames_without_map)
     metrics["rejected_lights"] = int(res.rejected_lights)
+    metrics["reinitialisations"] = [dict(r) for r in res.reinitialisations]
     metrics.update(extra or {})
     tmp = out / "metrics.json.tmp"
     tmp.write_text(json.dumps(metrics, indent=2))
@@ -340,6 +491,9 @@ class LocalizeOptions:
     skip_bad_frames: bool = False
     seed: int = 0
     check_overlap: bool = True
+    init_sigma: tuple[float, float] | None = None       # (m, deg): a GNSS-grade start, found by the global search
+    inject_jump: tuple[int, float, float] | None = None  # (frame, dx, dy): an odometry teleport (a test)
+    lane_check: bool = False                            # the lost-lane check and re-initialisation
 
 
 def localize_job(opts: LocalizeOptions, note: Callable[[str], None] = lambda s: None
@@ -374,9 +528,19 @@ def localize_job(opts: LocalizeOptions, note: Callable[[str], None] = lambda s: 
     if opts.backend != "default":   # metrics.json of the default back end stays as it was
         extra["backend"] = opts.backend
     out = Path(opts.out)
+    if opts.init_sigma is not None:
+        if not (opts.init_sigma[0] > 0 and opts.init_sigma[1] > 0):
+            raise InputError(None, f"--init-sigma must be two positive numbers (m, deg), got {opts.init_sigma}")
+        extra["init_sigma"] = list(opts.init_sigma)
+    if opts.inject_jump is not None:
+        extra["inject_jump"] = list(opts.inject_jump)
     try:
         res = localize_sequence(seq, hd, perception, cfg, seed=opts.seed, index=index,
-                                skip_bad_frames=opts.skip_bad_frames, check_overlap=opts.check_overlap)
+                                skip_bad_frames=opts.skip_bad_frames, check_overlap=opts.check_overlap,
+                                init_noise=None if opts.init_sigma is None else gnss_noise(*opts.init_sigma),
+                                search_start=opts.init_sigma is not None,
+                                recovery=RecoveryConfig() if opts.lane_check else None,
+                                jump=opts.inject_jump)
     except Interrupted as e:
         if e.partial:
             write_results(out, seq, e.partial["estimate"], {**extra, "interrupted": True, "stopped_at_frame": e.frame})

@@ -237,8 +237,12 @@ class Localizer:
         self._last_pose: gtsam.Pose3 | None = None
 
     # -- set-up -------------------------------------------------------------------------------
-    def initialize(self, timestamp: float, T_world_vehicle, sigma: np.ndarray = DEFAULT_PRIOR_SIGMA) -> None:
-        """Start from a prior pose (e.g. from GNSS) with per-axis sigmas [ω (3) rad, v (3) m]."""
+    def initialize(self, timestamp: float, T_world_vehicle, sigma: np.ndarray = DEFAULT_PRIOR_SIGMA,
+                   keep_estimates: bool = False) -> None:
+        """Start from a prior pose (e.g. from GNSS) with per-axis sigmas [ω (3) rad, v (3) m].
+
+        ``keep_estimates``: a re-initialisation during a drive — the odometry scale and yaw-rate
+        bias learnt so far are kept (as the starting values beside their priors)."""
         T = as_matrix(T_world_vehicle)
         if not np.all(np.isfinite(T)):
             raise ValueError("prior pose is not finite")
@@ -254,8 +258,9 @@ class Localizer:
         self._prior = (as_pose3(T), sigma)
         self._last_pose = as_pose3(T)
         self._pending_first = True
-        self.scale = 1.0     # the current estimate of the wheel-odometry scale (1: not estimated)
-        self.yaw_bias = 0.0  # ... and of its yaw-rate bias, rad/s (0: not estimated)
+        if not (keep_estimates and hasattr(self, "scale")):
+            self.scale = 1.0     # the current estimate of the wheel-odometry scale (1: not estimated)
+            self.yaw_bias = 0.0  # ... and of its yaw-rate bias, rad/s (0: not estimated)
         self._last_t: float | None = None
 
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
@@ -294,7 +299,7 @@ class Localizer:
             guess = self._prior[0]
             P_guess = np.diag(self._prior[1] ** 2)
             graph.add(gtsam.PriorFactorPose3(X(k), guess, gtsam.noiseModel.Diagonal.Sigmas(self._prior[1])))
-            self._add_scalar_priors(graph, values, 1.0, 0.0)
+            self._add_scalar_priors(graph, values, self.scale, self.yaw_bias)
             self._pending_first = False
         else:
             if odometry is not None:

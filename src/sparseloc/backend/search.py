@@ -220,25 +220,28 @@ def visible_cost(points: np.ndarray, T_world_vehicle: np.ndarray, camera: Pinhol
 
 
 def objective(points: np.ndarray, T_world_vehicle: np.ndarray, camera: PinholeCamera, cm, T_start,
-              start_sigma: np.ndarray, config: LocalizerConfig, sigma: float, min_points: int = 5) -> np.ndarray:
+              start_sigma: np.ndarray, config: LocalizerConfig, sigma: float, min_points: int = 5,
+              prior_weight: float = 1.0) -> np.ndarray:
     """(H,) what the single-frame solver minimises, comparable across poses: the mean border
     cost of :func:`visible_cost` over each pose's own points, times the points the solver lets
     one image count as (``config.single_frame_effective_points``), plus the start prior's
     squared Mahalanobis distance (GTSAM's ``Logmap(T_start⁻¹·T)`` whitened by ``start_sigma``).
-    Poses that see fewer than ``min_points`` points get inf."""
+    Poses that see fewer than ``min_points`` points get inf; ``prior_weight`` scales the prior
+    term (below 1: the image has the larger say)."""
     T = np.asarray(T_world_vehicle, dtype=float).reshape(-1, 4, 4)
     mean, n = visible_cost(points, T, camera, cm, sigma, config.lane_cauchy_k, config.border_range,
                            config.image_margin)
     P0 = as_pose3(T_start)
     sig = np.maximum(np.asarray(start_sigma, dtype=float).reshape(6), 1e-9)
     prior = np.array([np.sum((gtsam.Pose3.Logmap(P0.between(as_pose3(t))) / sig) ** 2) for t in T])
-    total = config.single_frame_effective_points * mean + prior
+    total = config.single_frame_effective_points * mean + prior_weight * prior
     return np.where(n >= min_points, total, np.inf)
 
 
 def global_search(index: MapIndex, camera: PinholeCamera, perception: PerceptionOutput, T_start,
                   start_sigma: np.ndarray, config: LocalizerConfig | None = None,
-                  search: SearchConfig | None = None, ground: bool = False) -> SearchResult:
+                  search: SearchConfig | None = None, ground: bool = False,
+                  prior_weight: float = 1.0) -> SearchResult:
     """Localize one image from a start pose known to ``start_sigma`` (6,) [ω rad, v m].
 
     Steps: the local solver from ``T_start``; hypotheses on :func:`hypothesis_grid` around the
@@ -272,7 +275,7 @@ def global_search(index: MapIndex, camera: PinholeCamera, perception: Perception
     coarse = build_costmap(perception, config.costmap,
                            dataclasses.replace(config.costmap_config, cap=search.coarse_cap))
     few = pts[subsample(len(pts), search.coarse_points)]
-    scores = objective(few, poses, camera, coarse, T0, sigma6, config, search.coarse_sigma)
+    scores = objective(few, poses, camera, coarse, T0, sigma6, config, search.coarse_sigma, prior_weight=prior_weight)
     picked = _pick_distinct(np.argsort(scores, kind="stable"), poses, search.refine, search)
 
     refined = [T_local]
@@ -281,14 +284,67 @@ def global_search(index: MapIndex, camera: PinholeCamera, perception: Perception
                                         ground=ground)
         refined.append(T)
     fine = build_costmap(perception, config.costmap, config.costmap_config)
-    costs = objective(pts, np.stack(refined), camera, fine, T0, sigma6, config, FINE_SIGMA_PX)
+    costs = objective(pts, np.stack(refined), camera, fine, T0, sigma6, config, FINE_SIGMA_PX, prior_weight=prior_weight)
     order = np.argsort(costs, kind="stable")
     best = int(order[0])
+    if not np.isfinite(costs[best]):       # no pose sees enough points: the local solution, not confident
+        cov = _covariance(T_local, pts, camera, fine, config, sigma6)
+        return SearchResult(T_local, float("nan"), cov, False, float("nan"), len(poses), len(pts))
     rivals = [costs[j] for j in order[1:] if _distinct(refined[best], refined[j], search)]
     gap = (rivals[0] / max(costs[best], 1e-9)) if rivals else float("inf")
     cov = _covariance(refined[best], pts, camera, fine, config, sigma6)
     return SearchResult(refined[best], float(costs[best]), cov, bool(gap >= search.confident_ratio), float(gap),
                         len(poses), len(pts))
+
+
+@dataclass(frozen=True)
+class LaneCheck:
+    """Outcome of :func:`check_lane`: ``disagrees`` when the search found a pose at least
+    ``min_shift_m`` beside the window's that explains the image ``ratio`` times better."""
+
+    disagrees: bool
+    T_world_vehicle: np.ndarray     # the search's pose (4,4)
+    shift_m: float                  # its lateral offset from the window's pose
+    ratio: float                    # objective at the window's pose / at the search's
+
+
+def check_lane(index: MapIndex, camera: PinholeCamera, perception: PerceptionOutput, T_window,
+               config: LocalizerConfig | None = None, lat_sigma_m: float = 1.8, yaw_sigma_deg: float = 1.0,
+               min_shift_m: float = 1.0, ratio: float = 1.5, ground: bool = True,
+               prior_weight: float = 0.1, T_candidate=None) -> LaneCheck:
+    """Does the image say the car is in another lane than the pose graph's ``T_window``?
+
+    A :func:`global_search` around ``T_window`` over ±2.5·``lat_sigma_m`` laterally (wide enough
+    for a neighbouring lane) and ±2.5·``yaw_sigma_deg`` (on the road plane with ``ground``); the
+    window's pose and the search's compared by :func:`objective` with the prior at
+    ``prior_weight`` (the question is what the image says: at full weight a wide prior still
+    outweighed an image that fitted the true lane 25 times better per point, 4 m away).
+    ``T_candidate``: instead of searching, test that pose (e.g. an earlier check's, carried on by
+    the odometry) after the local solver's refinement — a confirmation of one hypothesis."""
+    config = config or LocalizerConfig()
+    T = as_matrix(T_window)
+    sigma = np.array([np.radians(0.5), np.radians(0.5), np.radians(yaw_sigma_deg), 0.5, lat_sigma_m, 0.1])
+    if T_candidate is None:
+        res = global_search(index, camera, perception, T, sigma, config, SearchConfig(refine=4), ground=ground,
+                            prior_weight=prior_weight)
+        if not np.isfinite(res.cost):
+            return LaneCheck(False, T, 0.0, float("nan"))
+        T_alt = res.T_world_vehicle
+    else:
+        T_alt = localize_single_frame(index, camera, perception, as_matrix(T_candidate), config,
+                                      prior_sigma=np.array([0.01, 0.01, np.radians(yaw_sigma_deg), 0.5, 0.5, 0.1]),
+                                      ground=ground)[0]
+    fine = build_costmap(perception, config.costmap, config.costmap_config)
+    near = index.near(camera.T_world_camera(T)[:2, 3], config.border_range + 2.5 * lat_sigma_m + 2.0)
+    pts = index.points[np.sort(near)]
+    pts = pts[subsample(len(pts), SearchConfig().max_points)]
+    here, there = objective(pts, np.stack([T, T_alt]), camera, fine, T, sigma, config, FINE_SIGMA_PX,
+                            prior_weight=prior_weight)
+    shift = float(pose_error(T, T_alt).lat)
+    if not (np.isfinite(here) and np.isfinite(there)):     # too few points seen to compare
+        return LaneCheck(False, T_alt, shift, float("nan"))
+    r = float(here / max(there, 1e-9))
+    return LaneCheck(bool(abs(shift) >= min_shift_m and r >= ratio), T_alt, shift, r)
 
 
 def _covariance(T: np.ndarray, pts: np.ndarray, camera: PinholeCamera, cm, config: LocalizerConfig,
@@ -301,5 +357,6 @@ def _covariance(T: np.ndarray, pts: np.ndarray, camera: PinholeCamera, cm, confi
     return np.linalg.inv(info)
 
 
-__all__ = ["SearchConfig", "SearchResult", "global_search", "hypothesis_grid", "hypothesis_poses", "objective",
+__all__ = ["LaneCheck", "SearchConfig", "SearchResult", "check_lane", "global_search", "hypothesis_grid",
+           "hypothesis_poses", "objective",
            "project_many", "score_poses", "snap_to_plane", "visible_cost"]

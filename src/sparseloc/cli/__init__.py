@@ -202,11 +202,21 @@ def map_info(map_path: str, as_json: bool, origin) -> None:
 @click.option("--no-overlap-check", is_flag=True,
               help="Start even when the drive does not begin on the map's roads (a start off the "
                    "mapped area, e.g. in a car park); by default such a drive stops before the first frame.")
+@click.option("--init-sigma", nargs=2, type=float, default=None, metavar="M DEG",
+              help="Start from a GNSS-grade fix: the first pose perturbed by M m (lon, lat) and DEG deg "
+                   "(yaw) standard deviations, found again by the global search.")
+@click.option("--lane-check", is_flag=True,
+              help="Check for a lost lane (every 5 frames a wide single-image search; two agreeing "
+                   "disagreements in a row re-initialise the pose graph). Experimental: docs/backend.md.")
+@click.option("--inject-jump", nargs=3, type=(int, float, float), default=None, metavar="FRAME DX DY",
+              help="Test of the recovery: the odometry step ending at FRAME moves DX m forward and DY m "
+                   "left more than measured.")
 @click.option("--seed", default=0, show_default=True, help="Seed of the oracle's errors and of the prior's noise.")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder for the results.")
 @threads_option
 def localize_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, backend, window, no_lights, no_ground,
-                 yaw_bias, skip_bad_frames, no_overlap_check, seed, out) -> None:
+                 yaw_bias, skip_bad_frames, no_overlap_check, init_sigma, lane_check, inject_jump, seed,
+                 out) -> None:
     """Localize a drive in a sparse HD map: the main job.
 
     \b
@@ -216,7 +226,8 @@ def localize_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, backen
     the sequence has ground truth: OUT/groundtruth.tum,
     OUT/metrics.json (RMSE and MAE of lon, lat, z [m] and yaw, pitch, roll [deg]; frames;
     max_lat; frames_without_map: frames whose perception added no map factor;
-    rejected_lights: light associations refused by the innovation gate) and OUT/errors.png.
+    rejected_lights: light associations refused by the innovation gate; reinitialisations:
+    frame, time and reason of each re-initialisation by the lost-lane check) and OUT/errors.png.
     A sequence without odometry gets it emulated from its ground-truth poses with the
     simulator's motion model.
 
@@ -242,7 +253,8 @@ def localize_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, backen
                            costmap=costmap, window=window, backend=backend.lower(), use_lights=not no_lights,
                            ground=not no_ground,
                            yaw_bias=yaw_bias, skip_bad_frames=skip_bad_frames, seed=seed,
-                           check_overlap=not no_overlap_check)
+                           check_overlap=not no_overlap_check, init_sigma=init_sigma,
+                           inject_jump=inject_jump, lane_check=lane_check)
     try:
         res, m = localize_job(opts, note=lambda line: click.echo(line, err=True))
     except Interrupted as e:
@@ -264,6 +276,8 @@ def localize_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, backen
                    err=True)
     if res.frames_without_map:
         click.echo(f"{res.frames_without_map} of {len(res.timestamps)} frames added no map factor", err=True)
+    for r in res.reinitialisations:
+        click.echo(f"re-initialised at frame {r['frame']} ({r['t']:.1f} s into the drive): {r['reason']}", err=True)
     if res.rejected_lights:
         click.echo(f"{res.rejected_lights} traffic-light association(s) refused by the innovation gate "
                    "(a light the map has elsewhere, or a wrong association)", err=True)

@@ -1,0 +1,102 @@
+"""Recovery from a poor start and from a lost lane (sparseloc.run, sparseloc.backend.search):
+the GNSS-grade start found again by the global search, the lane check against known offsets,
+the odometry teleport of --inject-jump, and the pose graph repairing it."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from sparseloc.backend.localizer import DEFAULT_PRIOR_SIGMA, LocalizerConfig
+from sparseloc.backend.search import check_lane
+from sparseloc.datasets import sequence_odometry
+from sparseloc.errors import InputError
+from sparseloc.geometry import matrices_from_xyz_ypr, pose_error
+from sparseloc.run import RecoveryConfig, gnss_noise, initial_pose, inject_jump, localize_sequence
+from sparseloc.sim.oracle import OraclePerception
+
+
+def test_gnss_noise_and_the_teleport_change_only_what_they_say(drive):
+    seq, _, _ = drive
+    s = gnss_noise(3.0, 10.0)
+    np.testing.assert_allclose(s[[2, 3, 4]], [np.radians(10.0), 3.0, 3.0])
+    np.testing.assert_allclose(s[[0, 1, 5]], (DEFAULT_PRIOR_SIGMA / 2)[[0, 1, 5]])
+    odo, _, _ = sequence_odometry(seq, 0)
+    t = float(odo.t_to[40])
+    jumped = inject_jump(odo, t, 0.5, -4.0)
+    changed = np.flatnonzero(np.any(np.abs(jumped.deltas - odo.deltas) > 0, axis=(1, 2)))
+    assert changed.tolist() == [40]
+    # the extra motion is (0.5, -4) m in the frame the step ends in
+    np.testing.assert_allclose(np.linalg.inv(odo.deltas[40]) @ jumped.deltas[40][:, 3], [0.5, -4.0, 0, 1], atol=1e-12)
+    with pytest.raises(InputError, match="no odometry step ends"):
+        inject_jump(odo, t + 0.01, 0, 4)
+
+
+def test_lane_check_sees_a_neighbouring_lane_and_not_the_true_one(drive):
+    """Oracle perception: at the true pose no check disagrees; 3.5 m beside it (one lane over)
+    most checks point back by -3.5 m (measured 0 of 12 and 8 of 12)."""
+    seq, _, index = drive
+    orc = OraclePerception(seq, index, seed=0)
+    J = matrices_from_xyz_ypr(np.array([[0.0, 3.5, 0.0]]), np.zeros((1, 3)))[0]
+    cfg, rec = LocalizerConfig(), RecoveryConfig()
+    false_alarms = found = 0
+    ks = np.linspace(10, len(seq) - 10, 12).round().astype(int)
+    for k in ks:
+        per = orc(int(k), seq.images[k])
+        T = seq.T_world_vehicle[k]
+        a = check_lane(index, seq.camera, per, T, cfg, min_shift_m=rec.min_shift_m, ratio=rec.ratio)
+        b = check_lane(index, seq.camera, per, T @ J, cfg, min_shift_m=rec.min_shift_m, ratio=rec.ratio)
+        false_alarms += a.disagrees
+        found += b.disagrees and abs(b.shift_m + 3.5) < 0.3 and abs(pose_error(T, b.T_world_vehicle).lat) < 0.3
+    assert false_alarms == 0
+    assert found >= 7, found
+
+
+def test_a_teleport_is_repaired_and_a_clean_drive_is_left_alone(drive):
+    """4 m sideways in the odometry at frame 100: re-initialised within 5 s and back under 0.3 m;
+    the same drive without it: no re-initialisation."""
+    seq, hd, index = drive
+    cfg = LocalizerConfig()
+    orc = OraclePerception(seq, index, seed=0)
+    hit = localize_sequence(seq, hd, orc, cfg, progress=False, recovery=RecoveryConfig(), jump=(100, 0.0, 4.0))
+    assert len(hit.reinitialisations) == 1
+    r = hit.reinitialisations[0]
+    assert 100 <= r["frame"] and seq.timestamps[r["frame"]] - seq.timestamps[100] <= 5.0
+    lat = np.abs(pose_error(seq.T_world_vehicle, hit.poses).lat)
+    assert lat[99] < 0.3 and lat[100] > 3.0                   # the teleport took the estimate a lane over
+    assert np.all(lat[r["frame"]:r["frame"] + 50] < 0.3)
+    clean = localize_sequence(seq, hd, OraclePerception(seq, index, seed=0), cfg, progress=False,
+                              recovery=RecoveryConfig())
+    assert clean.reinitialisations == ()
+
+
+def _head(seq, n: int):
+    """The first ``n`` frames of a sequence (its odometry steps among them)."""
+    odo = seq.odometry
+    if odo is not None:
+        keep = odo.t_to <= seq.timestamps[n - 1] + 1e-9
+        odo = dataclasses.replace(odo, t_from=odo.t_from[keep], t_to=odo.t_to[keep], deltas=odo.deltas[keep])
+    return dataclasses.replace(seq, timestamps=seq.timestamps[:n], images=seq.images[:n],
+                               T_world_vehicle=seq.T_world_vehicle[:n], scene=seq.scene[:n], odometry=odo)
+
+
+def test_a_gnss_grade_start_is_found_by_the_search(drive):
+    """3 m / 10° start noise, seeds the images decide (of 20 seeds the search over the first five
+    frames was right in 5, the local solver's alignment in 1): the searched start stays within
+    0.3 m laterally over the first 12 s; the local solver's alignment of the same start does not."""
+    seq, hd, index = drive
+    seq = _head(seq, 60)
+    cfg = LocalizerConfig()
+    for seed in (15, 19):
+        T0, _ = initial_pose(seq, seed, gnss_noise(3.0, 10.0))
+        e0 = pose_error(seq.T_world_vehicle[0], T0)
+        assert abs(e0.lat) > 0.75 or abs(np.degrees(e0.yaw)) > 5.0      # a start well off
+        res = {}
+        for search in (True, False):
+            run = localize_sequence(seq, hd, OraclePerception(seq, index, seed=seed), cfg, seed=seed, progress=False,
+                                    init_noise=gnss_noise(3.0, 10.0), search_start=search)
+            res[search] = np.abs(pose_error(seq.T_world_vehicle, run.poses).lat)
+        assert np.all(res[True] < 0.3), res[True][:10]
+        assert res[False][0] > 1.0, res[False][:10]
