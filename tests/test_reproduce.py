@@ -41,6 +41,28 @@ def test_report_has_the_documented_keys(run):
         assert f"]({name})" in (out / "report.md").read_text()
 
 
+def test_ablation_goes_from_the_paper_to_the_default_one_addition_at_a_time(run):
+    from sparseloc.backend import ADDITIONS
+
+    out, rep, _ = run
+    rows = json.loads((out / "ablation.json").read_text())
+    assert rows == rep["ablation"] and "## Ablation" in (out / "report.md").read_text()
+    for cm in ("D+", "D"):
+        cum = [r for r in rows if r["costmap"] == cm and r["kind"] == "cumulative"]
+        assert cum[0]["name"] == "paper" and cum[0]["additions"] == []
+        for a, b in zip(cum, cum[1:]):
+            new = set(b["additions"]) - set(a["additions"])
+            assert set(a["additions"]) < set(b["additions"]) and len(new) == 1 and b["name"] == f"+ {new.pop()}"
+        default = [r for r in cum if r["default"]]
+        assert len(default) == 1 and default[0] is cum[-1]
+        # the default row is Table II's run: the same numbers (for D from a run whose D+-only
+        # combination differs, which D must ignore)
+        assert default[0]["mae"] == pytest.approx(rep["table2"][cm]["mae"], rel=1e-9, abs=1e-12)
+    assert [r["additions"] for r in rows if r["costmap"] == "D+" and r["kind"] == "cumulative"][-1] == list(ADDITIONS)
+    combine = {r["name"]: r for r in rows if r["kind"] == "combine"}
+    assert combine["default, combine=dist"]["mae"] == rep["table2"]["D+"]["mae"]
+
+
 def test_table2_recomputed_with_evo(run):
     """Every Table II number from the saved TUM files with evo's file reader and Lie algebra."""
     from evo.core import lie_algebra, metrics, sync, transformations

@@ -343,7 +343,7 @@ def single_frame_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, no
     click.echo(f"median time per trial: {1000 * r['median_seconds']:.0f} ms")
 
 
-def _reproduce(out, quick, seed, checkpoint) -> None:
+def _reproduce(out, quick, seed, checkpoint, ablation: bool = True) -> None:
     from pathlib import Path
 
     from ..experiments.reproduce import (
@@ -356,7 +356,7 @@ def _reproduce(out, quick, seed, checkpoint) -> None:
 
     checked_out(out)
     cfg = (ReproduceConfig.quick_run(seed=seed, checkpoint=checkpoint) if quick
-           else ReproduceConfig(seed=seed, checkpoint=checkpoint))
+           else ReproduceConfig(seed=seed, checkpoint=checkpoint, ablation=ablation))
     rep = reproduce(Path(out), cfg, log=lambda s: click.echo(s, err=True))
     click.echo("\nTable I — single-image localization (paper in parentheses)\n")
     click.echo(table1_markdown(rep["table1"]))
@@ -374,8 +374,9 @@ def _reproduce(out, quick, seed, checkpoint) -> None:
 @click.option("--seed", default=23, show_default=True,
               help="Seed of the drive and trials (the held-out perception set uses seed + 1000).")
 @click.option("--checkpoint", default=None, metavar="CKPT", help="Network checkpoint (default: the shipped one).")
+@click.option("--no-ablation", is_flag=True, help="Leave out the ablation rows (about 7 min of the full run).")
 @threads_option
-def reproduce_cmd(out, quick, seed, checkpoint) -> None:
+def reproduce_cmd(out, quick, seed, checkpoint, no_ablation) -> None:
     """Reproduce the paper's experiments: Table I, Table II, calibration, figures.
 
     \b
@@ -385,10 +386,12 @@ def reproduce_cmd(out, quick, seed, checkpoint) -> None:
       DIR/report.json  table1, table2, calibration, figures, timings
       DIR/runs/<row>/  trajectory.tum, groundtruth.tum, metrics.json per Table II row
       DIR/table1_trials.csv  every single-image trial (ground truth, start, result)
+      DIR/ablation.json  the paper's pose graph, then one addition at a time up to the
+                       default, D+ and D (not with --quick or --no-ablation)
     A rerun reuses every stage whose inputs did not change (DIR/cache.json).
     The full run takes about 20 min on two CPU cores; --quick about 5.
     """
-    _reproduce(out, quick, seed, checkpoint)
+    _reproduce(out, quick, seed, checkpoint, ablation=not no_ablation)
 
 
 @main.command("demo")

@@ -47,6 +47,7 @@ from ..run import NetworkPerception, dead_reckoning, localize_sequence, localize
 from ..sim.oracle import OraclePerception
 from ..sim.pipeline import simulate_drive_dataset, simulate_perception_dataset
 from .figures import FramePanel, plot_reprojection, plot_softmax_vs_evidential
+from .ablation import ablation_markdown, ablation_rows, run_of, unique_configs
 from .single_frame import SUCCESS_LAT_M, SUCCESS_YAW_DEG, single_frame_trials
 
 # the paper (§7), for the report.
@@ -82,6 +83,8 @@ class ReproduceConfig:
         trials: single-image trials per Table I row. noise: Table I rows (± m, ± deg).
         checkpoint: network checkpoint (default: the shipped one).
         figure_frames: frames in the reprojection figure.
+        ablation: also run the ablation rows (:mod:`sparseloc.experiments.ablation`) in the
+            network's pass over the drive (about 7 min more on the full drive).
     """
 
     seed: int = 23
@@ -92,11 +95,13 @@ class ReproduceConfig:
     checkpoint: str | None = None
     figure_frames: int = 4
     quick: bool = False
+    ablation: bool = True
 
     @classmethod
     def quick_run(cls, seed: int = 23, checkpoint: str | None = None) -> "ReproduceConfig":
         """The ``--quick`` settings: a 0.5 km drive, 100 held-out images, 50 trials per row."""
-        return cls(seed=seed, length_km=0.5, heldout_images=100, trials=50, checkpoint=checkpoint, quick=True)
+        return cls(seed=seed, length_km=0.5, heldout_images=100, trials=50, checkpoint=checkpoint, quick=True,
+                   ablation=False)
 
 
 # --------------------------------------------------------------------------- cache
@@ -278,6 +283,10 @@ def write_report(out: Path, report: dict) -> Path:
           "borders (D); odometry: dead reckoning; oracle: the simulator's degraded ground truth as "
           "perception, D+. The paper reports D+.", "",
           table2_markdown(report["table2"]), "",
+          *(["## Ablation — from the paper's pose graph to the default", "",
+              "The paper's configuration, then one addition at a time (docs/backend.md); the same drive "
+              "and perception. The last rows change only D+'s combination of distance and probability.", "",
+              ablation_markdown(report["ablation"]), ""] if report.get("ablation") else []),
           "## Calibration (held-out perception set)", "",
           calibration_markdown(report["calibration"]), ""]
     captions = {"reprojection.png": "Map reprojected with the D+ estimate",
@@ -341,7 +350,10 @@ def reproduce(out: str | Path, config: ReproduceConfig = ReproduceConfig(), prog
     # the back end's settings are part of what a run depends on (defaults change between versions)
     backend_key = {c: repr(LocalizerConfig(costmap=c)) for c in ("d+", "d")}
     net_key = {"drive": drive_key, "checkpoint": ckpt_key, "trials": config.trials, "backend": backend_key,
-               "noise": [list(n) for n in config.noise], "version": __version__}
+               "noise": [list(n) for n in config.noise], "version": __version__, "ablation": config.ablation}
+    abl_rows = ablation_rows() if config.ablation else []
+    ablation_runs = {k: c for k, c in unique_configs(abl_rows).items()
+                     if c not in (LocalizerConfig(costmap="d+"), LocalizerConfig(costmap="d"))}
 
     def network_stage() -> None:
         net = NetworkPerception(ckpt, camera_hw=(seq.camera.height, seq.camera.width))
@@ -353,12 +365,21 @@ def reproduce(out: str | Path, config: ReproduceConfig = ReproduceConfig(), prog
             if k in keep and p is not None:
                 kept[k] = p
 
-        res = localize_sequence_multi(seq, hd, net, {"D+": LocalizerConfig(costmap="d+"),
-                                                     "D": LocalizerConfig(costmap="d")},
+        main_runs = {"D+": LocalizerConfig(costmap="d+"), "D": LocalizerConfig(costmap="d")}
+        res = localize_sequence_multi(seq, hd, net, {**main_runs, **ablation_runs},
                                       seed=config.seed, index=index, progress=progress, on_frame=on_frame)
-        for name, r in res.items():
-            write_results(runs / name, seq, r, {"perception": "network", "checkpoint": str(ckpt),
-                                                "costmap": name})
+        for name in main_runs:
+            write_results(runs / name, seq, res[name], {"perception": "network", "checkpoint": str(ckpt),
+                                                        "costmap": name})
+        if abl_rows:
+            known = {**main_runs, **ablation_runs}
+            table = []
+            for row in abl_rows:
+                r = res[run_of(row, known)]
+                table.append({k: row[k] for k in ("name", "costmap", "default", "kind")}
+                             | {"additions": list(row["config"].additions()), "mae": r.metrics["mae"],
+                                "rmse": r.metrics["rmse"], "max_lat": r.metrics.get("max_lat")})
+            (out / "ablation.json").write_text(json.dumps(table, indent=1))
         frames = [(seq.T_world_vehicle[k], kept[k]) for k in sorted(kept)]
         log(f"[3/6] Table I: {len(config.noise)} noise levels × D, D+ × {config.trials} trials")
         rows, trials_log = table1_rows(frames, index, seq.camera, config.noise, config.trials, config.seed,
@@ -367,7 +388,8 @@ def reproduce(out: str | Path, config: ReproduceConfig = ReproduceConfig(), prog
         (out / "table1.json").write_text(json.dumps(rows, indent=1))
 
     stages.run("network", net_key, [runs / "D+" / "metrics.json", runs / "D" / "metrics.json",
-                                    out / "table1.json", out / "table1_trials.csv"], network_stage,
+                                    out / "table1.json", out / "table1_trials.csv"]
+               + ([out / "ablation.json"] if abl_rows else []), network_stage,
                step="[3/6]", doing=f"network perception over {len(seq)} frames, pose graphs D+ and D",
                what="network runs and Table I", timing="network + Table I")
 
@@ -418,6 +440,7 @@ def reproduce(out: str | Path, config: ReproduceConfig = ReproduceConfig(), prog
         "table1": json.loads((out / "table1.json").read_text()),
         "table2": table2,
         "calibration": cal,
+        "ablation": json.loads((out / "ablation.json").read_text()) if abl_rows else [],
         "paper": {"table1": PAPER_TABLE1, "table2": PAPER_TABLE2, "calibration": PAPER_CALIBRATION},
         "figures": figures,
         "timings": timings,
