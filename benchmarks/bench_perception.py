@@ -13,7 +13,7 @@ count sits at ``roi.detections_per_img``), the slow end for the detection post-p
 trained network usually keeps far fewer.
 
 Usage: python benchmarks/bench_perception.py [--threads 1] [--quick] [--iters 10]
-       [--paper-iters 2] [--presets cpu,paper] [--device auto|cpu|cuda]
+       [--paper-iters 2] [--presets cpu,cpu_b0,paper] [--device auto|cpu|cuda]
        python benchmarks/bench_perception.py --json [--iters 10] [--paper-iters 2]
 
 ``--json`` prints one line, ``{"cpu": {"threads_1": {"fps", "ms_per_frame"}, "threads_2": {…},
@@ -43,7 +43,7 @@ def parse_args() -> argparse.Namespace:
     ap.add_argument("--iters", type=int, default=10, help="timed calls per case, cpu preset and CUDA")
     ap.add_argument("--paper-iters", type=int, default=2, help="timed calls per case, paper preset on CPU")
     ap.add_argument("--warmup", type=int, default=1, help="untimed calls before each case")
-    ap.add_argument("--presets", default="cpu,paper")
+    ap.add_argument("--presets", default="cpu,cpu_b0,paper")
     ap.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                     help="auto: CPU, then CUDA when available")
     ap.add_argument("--seed", type=int, default=0)

@@ -22,7 +22,7 @@ W, H = 128, 72
 
 
 def tiny_cfg(**extra):
-    return override(load_config("cpu"), tiny_network(H, W, **extra))
+    return override(load_config("cpu_b0"), tiny_network(H, W, **extra))
 
 
 def write_checkpoint(path, cfg, model=None, **changes):

@@ -27,7 +27,7 @@ LOSS_KEYS = {"loss_objectness", "loss_rpn_box_reg", "loss_classifier", "loss_box
 
 
 def tiny_cfg(**extra):
-    return override(load_config("cpu"), {**TINY, **extra})
+    return override(load_config("cpu_b0"), {**TINY, **extra})
 
 
 def make_batch(seed: int = 0):
@@ -150,12 +150,12 @@ def test_determinism_with_fixed_seed():
 
 
 def test_presets_load_and_build():
-    cpu, paper = load_config("cpu"), load_config(CONFIG_DIR / "paper.toml")
-    assert (cpu.name, cpu.backbone.name, cpu.input.height, cpu.input.width) == ("cpu", "efficientnet_b0", 288, 512)
+    cpu, paper = load_config("cpu_b0"), load_config(CONFIG_DIR / "paper.toml")   # cpu_b0: the former shipped preset
+    assert (cpu.name, cpu.backbone.name, cpu.input.height, cpu.input.width) == ("cpu_b0", "efficientnet_b0", 288, 512)
     assert (cpu.backbone.weights, cpu.semantic.evidence, cpu.roi.box_coding) == (None, "relu", "center")
-    lite = load_config("cpu_lite")   # the pretrained candidate: Lite0, exp evidence, one NIG per edge
-    assert (lite.backbone.name, lite.input.height, lite.input.width, lite.semantic.evidence, lite.roi.box_coding) == (
-        "efficientnet_lite0", 360, 640, "exp", "edges")
+    lite = load_config("cpu")   # the shipped one: pretrained Lite0, exp evidence, one NIG per edge
+    assert (lite.name, lite.backbone.name, lite.input.height, lite.input.width, lite.semantic.evidence,
+            lite.roi.box_coding) == ("cpu", "efficientnet_lite0", 360, 640, "exp", "edges")
     assert (paper.name, paper.backbone.name, paper.input.height, paper.input.width) == (
         "paper", "efficientnet_b3", 720, 1280,
     )

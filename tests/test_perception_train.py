@@ -46,7 +46,7 @@ def write_tiny_preset(path: Path, train: dict) -> Path:
 
 
 def tiny_cfg():
-    return override(load_config("cpu"), TINY)
+    return override(load_config("cpu_b0"), TINY)
 
 
 def make_set(root: Path, n_train: int = 4, n_val: int = 2, seed: int = 0) -> Path:

@@ -6,7 +6,7 @@
       # the D+ and D pose graphs with a network on the tuning drives, several starts each
 
 DATA: `sparseloc simulate perception --out DATA --images 2000 --seed 5 --images-per-city 50`.
-Each variant trains the `cpu_lite` preset (ImageNet-pretrained Lite0) at 320x180 on the first
+Each variant trains the `cpu` preset (ImageNet-pretrained Lite0) at 320x180 on the first
 ``--images`` images of each split for ``--epochs`` epochs, the KL weight reaching its maximum
 after half an epoch, and prints the validation row of its last epoch (ECE before any
 recalibration) with the evidence scale the post-hoc fit then chose (1 = calibrated as trained).
@@ -40,8 +40,8 @@ EVIDENCE_VARIANTS = {
 
 
 def evidence(args) -> None:
-    base = load_config("cpu_lite")
-    tc = load_train_config("cpu_lite")
+    base = load_config("cpu")
+    tc = load_train_config("cpu")
     rows = {}
     for name in args.variants:
         act, kl_max = EVIDENCE_VARIANTS[name]
