@@ -232,8 +232,9 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
     ``search_start``: align the prior by the global search
     (:func:`~sparseloc.backend.search.global_search`, the start's uncertainty ``init_noise``)
     instead of the local solver — for a GNSS-grade start metres and degrees off; when the first
-    image is not ``confident``, the next ones (``recovery.init_frames``, their poses carried back
-    to the first by the odometry) are tried and the most confident kept. ``recovery``: the lost-lane
+    image is not ``confident``, the next ones (``recovery.init_frames``) are searched too and the
+    candidate of least objective summed over them kept (:func:`_searched_start`); the map-overlap
+    check then runs from the pose found. ``recovery``: the lost-lane
     check (:class:`RecoveryConfig`; None: none). ``jump``: ``(frame, dx, dy)`` adds a teleport to
     the odometry step ending at that frame (:func:`inject_jump`, a test).
     """
@@ -303,7 +304,7 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
                                                rec.init_frames,
                                                lambda k: early.setdefault(k, perception(k, seq.images[k])))
             sigma = DEFAULT_PRIOR_SIGMA if confident else prior_sigma
-            if check_overlap and not locs.keys() - {name}:   # the drive must overlap the map from the found start
+            if check_overlap and name == next(iter(configs)):   # the drive must overlap the map from the found start
                 problem = map_overlap_problem(index, seq, start, odo, cfg)
                 if problem:
                     raise InputError(None, problem)

@@ -199,12 +199,15 @@ def table1_rows(frames: list[tuple[np.ndarray, Any]], index, camera, noise, tria
 
 
 def write_trials_csv(path: Path, log: list[dict]) -> None:
+    """One row per trial; the poses with 17 significant digits (float64 round-trips exactly, so an
+    outside check recomputes Table I to the last digit: at 9 digits, poses hundreds of metres
+    from the origin lose micrometres, as much as a mean z error's sixth digit)."""
     cols = ["noise_m", "noise_deg", "costmap", "trial", "frame", "points", "success"]
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(cols + [f"{name}_{i}" for name in ("T_gt", "T_start", "T_final") for i in range(16)])
         for t in log:
-            w.writerow([t[c] for c in cols] + [f"{v:.9g}" for name in ("T_gt", "T_start", "T_final") for v in t[name]])
+            w.writerow([t[c] for c in cols] + [f"{v:.17g}" for name in ("T_gt", "T_start", "T_final") for v in t[name]])
 
 
 def read_trials_csv(path: Path) -> list[dict]:
