@@ -168,18 +168,46 @@ def map_info(map_path: str, as_json: bool, origin) -> None:
         click.echo(format_summary(map_path, summary, map_format(map_path)))
 
 
+def drive_options(f):
+    """--sequence, --map, --origin, --oracle, --checkpoint, --costmap: a drive, its map and the
+    perception to run on it (the commands that localize a sequence)."""
+    for opt in reversed([
+        click.option("--sequence", "sequence", required=True, metavar="DIR",
+                     help="A drive in the Lyft Level 5 format (simulated, or real with --map)."),
+        click.option("--map", "map_path", default=None, metavar="MAP",
+                     help="The map: Lanelet2 .osm, Lyft semantic_map.pb or Argoverse 2 log_map_archive_*.json "
+                          "(default: the sequence's own map.osm)."),
+        origin_option,
+        click.option("--oracle", is_flag=True,
+                     help="Perception from the simulator's ground truth (degraded like a network)."),
+        click.option("--checkpoint", default=None, metavar="CKPT",
+                     help="Perception from this network checkpoint (default: the network shipped with sparseloc)."),
+        click.option("--costmap", type=click.Choice(["d", "d+"], case_sensitive=False), default="d+",
+                     show_default=True,
+                     help="Lane-border cost map: d+ (from the uncertainty) or d (arg-max borders, Pauls et al.)."),
+    ]):
+        f = opt(f)
+    return f
+
+
+def perception_source(oracle: bool, checkpoint: str | None) -> str:
+    """``"oracle"`` or the checkpoint to run (default: the shipped one); a usage error for both."""
+    from ..perception import DEFAULT_CHECKPOINT
+
+    if oracle and checkpoint is not None:
+        raise click.UsageError("choose one perception: --oracle or --checkpoint CKPT")
+    if oracle:
+        return "oracle"
+    if checkpoint is None:
+        if not DEFAULT_CHECKPOINT.is_file():
+            raise InputError(DEFAULT_CHECKPOINT, "no network ships with this installation: "
+                                                 "pass --checkpoint CKPT or --oracle")
+        checkpoint = str(DEFAULT_CHECKPOINT)
+    return checkpoint
+
+
 @main.command("localize")
-@click.option("--sequence", "sequence", required=True, metavar="DIR",
-              help="A drive in the Lyft Level 5 format (simulated, or real with --map).")
-@click.option("--map", "map_path", default=None, metavar="MAP",
-              help="The map: Lanelet2 .osm, Lyft semantic_map.pb or Argoverse 2 log_map_archive_*.json "
-                   "(default: the sequence's own map.osm).")
-@origin_option
-@click.option("--oracle", is_flag=True, help="Perception from the simulator's ground truth (degraded like a network).")
-@click.option("--checkpoint", default=None, metavar="CKPT",
-              help="Perception from this network checkpoint (default: the network shipped with sparseloc).")
-@click.option("--costmap", type=click.Choice(["d", "d+"], case_sensitive=False), default="d+", show_default=True,
-              help="Lane-border cost map: d+ (from the uncertainty) or d (arg-max borders, Pauls et al.).")
+@drive_options
 @click.option("--backend", type=click.Choice(["default", "paper"], case_sensitive=False), default="default",
               show_default=True,
               help="default: the pose graph with this implementation's measured additions (road-surface "
@@ -238,18 +266,11 @@ def localize_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, backen
     Ctrl-C writes the frames done so far (metrics.json: interrupted).
     """
     from ..errors import Interrupted
-    from ..perception import DEFAULT_CHECKPOINT
     from ..run import LocalizeOptions, localize_job
 
-    if oracle and checkpoint is not None:
-        raise click.UsageError("choose one perception: --oracle or --checkpoint CKPT")
+    source = perception_source(oracle, checkpoint)
     checked_out(out)
-    if not oracle and checkpoint is None:
-        if not DEFAULT_CHECKPOINT.is_file():
-            raise InputError(DEFAULT_CHECKPOINT, "no network ships with this installation: "
-                                                 "pass --checkpoint CKPT or --oracle")
-        checkpoint = str(DEFAULT_CHECKPOINT)
-    opts = LocalizeOptions(sequence, out, "oracle" if oracle else checkpoint, map_path=map_path, origin=origin,
+    opts = LocalizeOptions(sequence, out, source, map_path=map_path, origin=origin,
                            costmap=costmap, window=window, backend=backend.lower(), use_lights=not no_lights,
                            ground=not no_ground,
                            yaw_bias=yaw_bias, skip_bad_frames=skip_bad_frames, seed=seed,
@@ -285,16 +306,7 @@ def localize_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, backen
 
 
 @main.command("single-frame")
-@click.option("--sequence", "sequence", required=True, metavar="DIR",
-              help="Lyft-format sequence with ground-truth ego poses (real, or from `sparseloc simulate drive`).")
-@click.option("--map", "map_path", default=None, metavar="MAP",
-              help="HD map (Lanelet2 .osm, Lyft semantic_map.pb, Argoverse 2 JSON); default: the sequence's map.osm.")
-@origin_option
-@click.option("--oracle", is_flag=True, help="Perception from the simulator's ground truth (degraded like a network).")
-@click.option("--checkpoint", default=None, metavar="CKPT",
-              help="Network checkpoint (default: the shipped one).")
-@click.option("--costmap", type=click.Choice(["d", "d+"], case_sensitive=False), default="d+", show_default=True,
-              help="Lane-border cost map: the paper's D or the uncertainty-aware D+.")
+@drive_options
 @click.option("--noise", nargs=2, type=float, required=True, metavar="M DEG",
               help="Start error: uniform ±M metres on lon, lat, z and ±DEG degrees on yaw, pitch, roll.")
 @click.option("--trials", default=200, show_default=True, help="Trials (cycling through evenly spaced frames).")
@@ -319,16 +331,8 @@ def single_frame_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, no
     import json
 
     from ..experiments.single_frame import SingleFrameOptions, single_frame_job
-    from ..perception import DEFAULT_CHECKPOINT
 
-    if oracle and checkpoint is not None:
-        raise click.UsageError("choose one perception: --oracle or --checkpoint CKPT")
-    if not oracle and checkpoint is None:
-        if not DEFAULT_CHECKPOINT.is_file():
-            raise InputError(DEFAULT_CHECKPOINT, "no network ships with this installation: "
-                                                 "pass --checkpoint CKPT or --oracle")
-        checkpoint = str(DEFAULT_CHECKPOINT)
-    opts = SingleFrameOptions(sequence, "oracle" if oracle else checkpoint, noise[0], noise[1], map_path=map_path,
+    opts = SingleFrameOptions(sequence, perception_source(oracle, checkpoint), noise[0], noise[1], map_path=map_path,
                               origin=origin, costmap=costmap, trials=trials, seed=seed, method=method.lower(),
                               ground=not no_ground, frames=frames)
     r = single_frame_job(opts, progress=not as_json)
