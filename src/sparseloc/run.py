@@ -21,7 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .backend.localizer import BACKENDS, DEFAULT_PRIOR_SIGMA, Localizer, LocalizerConfig, localize_single_frame
-from .backend.search import FINE_SIGMA_PX, check_lane, global_search, objective
+from .backend.search import FINE_SIGMA_PX, candidate_points, check_lane, global_search, objective
 from .costmap import build_costmap
 from .datasets import read_lyft_sequence, sequence_odometry, step_sigmas
 from .datasets.sequence import Odometry, Sequence
@@ -417,8 +417,7 @@ def _searched_start(index: MapIndex, seq: Sequence, cfg: LocalizerConfig, first:
     for p, T in seen:
         fine = build_costmap(p, cfg.costmap, cfg.costmap_config)
         Tj = C @ T[None]
-        near = index.near(seq.camera.T_world_camera(T0 @ T)[:2, 3], cfg.border_range + 10.0)
-        pts = index.points[np.sort(near)]
+        pts = candidate_points(index, seq.camera, T0 @ T, cfg.border_range + 10.0)
         total += np.nan_to_num(objective(pts, Tj, seq.camera, fine, T0 @ T, noise_sigma, cfg, FINE_SIGMA_PX),
                                nan=np.inf, posinf=1e9)
     return candidates[int(np.argmin(total))], False

@@ -195,6 +195,16 @@ def _pick_distinct(order: np.ndarray, poses: np.ndarray, n: int, search: SearchC
     return picked
 
 
+def candidate_points(index: MapIndex, camera: PinholeCamera, T_world_vehicle, radius: float,
+                     max_points: int | None = None) -> np.ndarray:
+    """(P,3) the map's border points within ``radius`` m (horizontal) of the camera at this pose,
+    in index order, evenly subsampled to ``max_points`` (None: all): the points poses near it
+    are scored on (each pose then uses those it sees, :func:`visible_cost`)."""
+    near = index.near(camera.T_world_camera(as_matrix(T_world_vehicle))[:2, 3], radius)
+    pts = index.points[np.sort(near)]
+    return pts if max_points is None else pts[subsample(len(pts), max_points)]
+
+
 def visible_cost(points: np.ndarray, T_world_vehicle: np.ndarray, camera: PinholeCamera, cm, sigma: float,
                  k: float, max_range: float, margin: float, min_depth: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     """Mean robust (Cauchy) border cost over the points each pose sees, and their number.
@@ -259,11 +269,9 @@ def global_search(index: MapIndex, camera: PinholeCamera, perception: Perception
     T0 = as_matrix(T_start)
     sigma6 = np.asarray(start_sigma, dtype=float).reshape(6)
     reach = search.span_sigma * float(max(sigma6[3], sigma6[4])) + 2.0
-    near = index.near(camera.T_world_camera(T0)[:2, 3], config.border_range + reach)
-    if not len(near):
+    pts = candidate_points(index, camera, T0, config.border_range + reach, search.max_points)
+    if not len(pts):
         return SearchResult(T0, float("nan"), np.diag(sigma6**2), False, float("nan"), 0, 0)
-    pts = index.points[np.sort(near)]
-    pts = pts[subsample(len(pts), search.max_points)]
 
     T_local, _, _ = localize_single_frame(index, camera, perception, T0, config, prior_sigma=sigma6,
                                           ground=ground)
@@ -335,9 +343,7 @@ def check_lane(index: MapIndex, camera: PinholeCamera, perception: PerceptionOut
                                       prior_sigma=np.array([0.01, 0.01, np.radians(yaw_sigma_deg), 0.5, 0.5, 0.1]),
                                       ground=ground)[0]
     fine = build_costmap(perception, config.costmap, config.costmap_config)
-    near = index.near(camera.T_world_camera(T)[:2, 3], config.border_range + 2.5 * lat_sigma_m + 2.0)
-    pts = index.points[np.sort(near)]
-    pts = pts[subsample(len(pts), SearchConfig().max_points)]
+    pts = candidate_points(index, camera, T, config.border_range + 2.5 * lat_sigma_m + 2.0, SearchConfig().max_points)
     here, there = objective(pts, np.stack([T, T_alt]), camera, fine, T, sigma, config, FINE_SIGMA_PX,
                             prior_weight=prior_weight)
     shift = float(pose_error(T, T_alt).lat)
@@ -359,4 +365,4 @@ def _covariance(T: np.ndarray, pts: np.ndarray, camera: PinholeCamera, cm, confi
 
 __all__ = ["LaneCheck", "SearchConfig", "SearchResult", "check_lane", "global_search", "hypothesis_grid",
            "hypothesis_poses", "objective",
-           "project_many", "score_poses", "snap_to_plane", "visible_cost"]
+           "candidate_points", "project_many", "score_poses", "snap_to_plane", "visible_cost"]
