@@ -65,6 +65,49 @@ def test_points_behind_the_camera_cost_the_cap(scene):
     np.testing.assert_array_equal(J, 0.0)
 
 
+def cost_map_scene(seed: int = 0):
+    """A real cost map (a smooth random field with ridges, padded to its cap) and border
+    points in front of, behind, and beside a camera, some projecting off the image."""
+    from sparseloc.costmap import costmap_from_array
+
+    rng = np.random.default_rng(seed)
+    cam = PinholeCamera(np.array([[470.0, 0.4, 318.7], [0.0, 465.0, 181.2], [0.0, 0.0, 1.0]]), 640, 360)
+    yy, xx = np.mgrid[0:180, 0:320]
+    img = 12.0 + 8.0 * np.sin(xx / 9.0 + rng.uniform(0, 6)) * np.cos(yy / 7.0) + rng.normal(0, 0.3, xx.shape)
+    cm = costmap_from_array(np.clip(img, 0.0, 20.0), cap=20.0)
+    # a half-resolution map of the 640x360 image: rebuild it at that grid (scale 0.5)
+    from sparseloc.costmap import CostMap
+
+    cm = CostMap(cm.grid, cm.pad, 640, 360, cm.cap, cm.border_grid)
+    T = pose(3.0, -1.0, 0.2, yaw=0.3, pitch=0.01, roll=-0.02)
+    local = np.column_stack([rng.uniform(-6, 45, 400), rng.uniform(-25, 25, 400), rng.uniform(-1.6, 0.5, 400)])
+    return cam, cm, T, np.stack([T.transformFrom(p) for p in local])
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_compiled_lane_residuals_match_the_numpy_path(seed):
+    # the compiled loop (a CostMap) and the numpy reference (its .sample) give the same residuals
+    # and Jacobian for points in the image, off it, in the padding ramp and behind the camera
+    cam, cm, T, pts = cost_map_scene(seed)
+    depth = cam.project(pts, T).depth
+    assert (depth < 1.0).sum() > 20 and (~cam.project(pts, T).valid & (depth > 1.0)).sum() > 20
+    for weight, sigma, k in ((1.0, 2.0, 3.0), (0.3, 8.0, 1.0)):
+        r, J = lane_border_error(T, pts, cam, cm, 17.0, sigma, k, jacobian=True, weight=weight)
+        r_np, J_np = lane_border_error(T, pts, cam, cm.sample, 17.0, sigma, k, jacobian=True, weight=weight)
+        np.testing.assert_allclose(r, r_np, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(J, J_np, rtol=1e-9, atol=1e-9 * np.abs(J_np).max())
+        assert lane_border_error(T, pts, cam, cm, 17.0, sigma, k, weight=weight)[1] is None
+
+
+def test_compiled_lane_jacobian_matches_finite_differences():
+    cam, cm, T, pts = cost_map_scene(5)
+    r, J = lane_border_error(T, pts, cam, cm, 20.0, 2.0, 3.0, jacobian=True)
+    F = fd_jacobian(lambda X: lane_border_error(X, pts, cam, cm, 20.0, 2.0, 3.0)[0], T, h=1e-7)
+    assert (np.abs(J).max(axis=1) > 0).sum() > 100         # most points see a slope
+    scale = np.abs(J).max(axis=1, keepdims=True) + 1e-6
+    assert np.all(np.abs(J - F) <= 1e-6 * scale), np.abs(J - F).max()
+
+
 def test_custom_factor_matches_its_function(scene):
     cam, T, pts = scene
     f = lane_border_factor(1, pts, cam, smooth_cost, 20.0, 2.0, 2.0)

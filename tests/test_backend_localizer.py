@@ -449,3 +449,27 @@ def test_an_unusable_frame_stops_the_run_after_writing_the_frames_before_or_is_s
     out = tmp_path / "first"
     r = CliRunner().invoke(main, ["localize", "--sequence", str(copy), "--oracle", "--out", str(out)])
     assert r.exit_code == 2 and str(first) in r.output and not out.exists()
+
+
+@pytest.mark.parametrize("hw", [(360, 640), (181, 321), (7, 9)])
+def test_road_distance_is_the_transform_of_the_nearest_resized_mask(hw):
+    # the occlusion filter's distance grid compares only the pixels OpenCV's nearest-neighbour
+    # resize keeps; it must equal resizing the full-resolution drivable mask itself
+    import cv2
+
+    from sparseloc.backend.localizer import road_distance
+    from sparseloc.observation import PerceptionOutput
+
+    h, w = hw
+    rng = np.random.default_rng(h)
+    logits = rng.normal(size=(3, h, w)).astype(np.float32)
+    logits[2, : h // 2] += 2.0   # sky-like top, drivable bottom
+    probs = np.exp(logits) / np.exp(logits).sum(0)
+    per = PerceptionOutput(probs, np.full((h, w), 0.1, np.float32))
+    lane = (per.probs[0] + per.probs[1]) > per.probs[2]
+    small = cv2.resize(lane.astype(np.uint8), (max(1, round(w * 0.5)), max(1, round(h * 0.5))),
+                       interpolation=cv2.INTER_NEAREST)
+    want = cv2.distanceTransform((1 - small).astype(np.uint8), cv2.DIST_L2, 3)
+    got, scale = road_distance(per)
+    assert scale == 0.5
+    np.testing.assert_array_equal(got, want)

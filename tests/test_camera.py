@@ -89,6 +89,24 @@ def test_pose_jacobian_matches_finite_differences(seed):
     assert np.all(np.abs(J - F) <= 1e-6 * scale), np.abs(J - F).max()
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_pullback_and_single_point_match_the_jacobian(seed):
+    # pullback(g) = g · J without forming J, and project_point = project of one point; J itself
+    # is checked against finite differences above
+    rng = np.random.default_rng(10 + seed)
+    cam = make_camera(skew=0.5 * seed)
+    T, X = random_scene(rng, 60)
+    proj = cam.project(X, T, jacobian=True)
+    g = rng.normal(size=(len(X), 2))
+    np.testing.assert_allclose(proj.pullback(g), np.einsum("ni,nij->nj", g, proj.jacobian), rtol=1e-12, atol=1e-9)
+    for i in range(0, len(X), 7):
+        uv, depth, J = cam.project_point(X[i], T, jacobian=True)
+        np.testing.assert_allclose(uv, proj.uv[i], rtol=1e-12, atol=1e-9)
+        assert depth == pytest.approx(proj.depth[i], rel=1e-12)
+        np.testing.assert_allclose(J, proj.jacobian[i], rtol=1e-10, atol=1e-9)
+    assert cam.project_point(X[0], T)[2] is None
+
+
 def test_scaled_camera_keeps_rays():
     cam = make_camera()
     half = cam.scaled(0.5)

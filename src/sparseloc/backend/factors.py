@@ -22,7 +22,9 @@ from typing import Callable
 import gtsam
 import numpy as np
 
-from ..geometry import PinholeCamera, skew
+from ..costmap import CostMap
+from ..geometry import PinholeCamera, as_matrix
+from .kernels import lane_border_residuals
 
 
 def cauchy_whiten(r: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
@@ -41,33 +43,41 @@ def cauchy_whiten(r: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def lane_border_error(T_world_vehicle: gtsam.Pose3, points: np.ndarray, camera: PinholeCamera,
-                      sample: Callable, cap: float, sigma: float, k: float,
+                      sample: CostMap | Callable, cap: float, sigma: float, k: float,
                       jacobian: bool = False, min_depth: float = 1.0, weight: float = 1.0):
     """Whitened robust residuals (M,) of lane-border points and their Jacobian (M,6).
 
     Args:
         points: (M,3) map border points (world).
-        sample: ``uv (M,2) -> (cost (M,), grad (M,2))`` of a cost map.
-        cap: cost of a point that does not project into the image.
+        sample: a :class:`~sparseloc.costmap.CostMap` (evaluated by the compiled loop of
+            :mod:`~sparseloc.backend.kernels`, the same arithmetic), or any
+            ``uv (M,2) -> (cost (M,), grad (M,2))`` (numpy, below).
+        cap: cost of a point behind the camera (``min_depth``).
         sigma: cost (px) that counts as one standard deviation.
         k: Cauchy scale in units of sigma.
         weight: factor on every residual after the kernel (< 1 when the points are correlated
             and should count as fewer independent measurements).
     """
-    proj = camera.project(points, T_world_vehicle, jacobian=jacobian, min_depth=min_depth)
+    if isinstance(sample, CostMap):
+        return lane_border_residuals(as_matrix(T_world_vehicle), np.ascontiguousarray(points, dtype=float),
+                                     camera, sample, cap, sigma, k, jacobian, min_depth, weight)
+    proj = camera.project(points, T_world_vehicle, min_depth=min_depth)
     front = proj.depth > min_depth
-    uv = np.where(front[:, None], proj.uv, -1e6)
-    c, g = sample(uv)
-    c = np.where(front, c, cap)
+    all_front = bool(front.all())
+    c, g = sample(proj.uv if all_front else np.where(front[:, None], proj.uv, -1e6))
+    if not all_front:
+        c = np.where(front, c, cap)
     rt, d = cauchy_whiten(c / sigma, k)
     if not jacobian:
         return weight * rt, None
-    g = np.where(front[:, None], g, 0.0)
-    J = np.einsum("ni,nij->nj", g, proj.jacobian) * (weight * d / sigma)[:, None]
+    if not all_front:
+        g = np.where(front[:, None], g, 0.0)
+    J = proj.pullback(g)
+    J *= (weight / sigma * d)[:, None]
     return weight * rt, J
 
 
-def lane_border_factor(key: int, points: np.ndarray, camera: PinholeCamera, sample: Callable,
+def lane_border_factor(key: int, points: np.ndarray, camera: PinholeCamera, sample: CostMap | Callable,
                        cap: float, sigma: float, k: float, weight: float = 1.0) -> gtsam.CustomFactor:
     """A ``CustomFactor`` on pose ``key`` with one residual per border point."""
     pts = np.ascontiguousarray(points, dtype=float)
@@ -87,13 +97,11 @@ def lane_border_factor(key: int, points: np.ndarray, camera: PinholeCamera, samp
 def light_error(T_world_vehicle: gtsam.Pose3, center_world: np.ndarray, detection_uv: np.ndarray,
                 camera: PinholeCamera, jacobian: bool = False):
     """Pixel error (2,) reprojection − detection of one light centre, and its Jacobian (2,6)."""
-    p = camera.project(np.asarray(center_world, dtype=float)[None], T_world_vehicle, jacobian=jacobian,
-                       min_depth=0.5)
-    e = p.uv[0] - detection_uv
-    if p.depth[0] <= 0.5:
+    uv, depth, J = camera.project_point(center_world, T_world_vehicle, jacobian=jacobian)
+    if depth <= 0.5:
         e = np.zeros(2)   # behind the camera: no information (never happens for matched lights)
         return e, (np.zeros((2, 6)) if jacobian else None)
-    return e, (p.jacobian[0] if jacobian else None)
+    return uv - detection_uv, J
 
 
 def light_factor(key: int, center_world: np.ndarray, detection_uv: np.ndarray, center_var: np.ndarray,
@@ -123,18 +131,17 @@ def ground_error(T_world_vehicle: gtsam.Pose3, normal: np.ndarray, offset: float
     components are the sines of the body's pitch and (minus) roll relative to the road, and
     ``h = n·t + d``, the height (m) of the vehicle origin above the plane.
     """
-    R = T_world_vehicle.rotation().matrix()
-    t = T_world_vehicle.translation()
-    n = np.asarray(normal, dtype=float)
-    a = R.T @ n
-    e = np.array([a[0], a[1], n @ t + offset])
+    # plain floats: numpy's per-operation overhead would dominate on 3-vectors
+    M = as_matrix(T_world_vehicle).tolist()
+    n0, n1, n2 = (float(v) for v in np.asarray(normal, dtype=float).reshape(3))
+    a = [M[0][i] * n0 + M[1][i] * n1 + M[2][i] * n2 for i in range(3)]     # Rᵀ n
+    e = np.array([a[0], a[1], n0 * M[0][3] + n1 * M[1][3] + n2 * M[2][3] + offset])
     if not jacobian:
         return e, None
-    J = np.zeros((3, 6))
-    # R' = R Exp(ω): a' = a + a × ω;  t' = t + R v
-    J[:2, :3] = skew(a)[:2]
-    J[2, 3:] = n @ R
-    return e, J
+    # R' = R Exp(ω): a' = a + a × ω (rows x, y of [a]×);  t' = t + R v: d h / d v = nᵀ R
+    return e, np.array([[0.0, -a[2], a[1], 0.0, 0.0, 0.0],
+                        [a[2], 0.0, -a[0], 0.0, 0.0, 0.0],
+                        [0.0, 0.0, 0.0, a[0], a[1], a[2]]])
 
 
 def ground_factor(key: int, normal: np.ndarray, offset: float, sigma: np.ndarray) -> gtsam.CustomFactor:
@@ -160,24 +167,31 @@ def odometry_factor(key_from: int, key_to: int, delta: np.ndarray, sigma: np.nda
                                     gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, dtype=float)))
 
 
-def corrected_odometry(delta: np.ndarray, scale: float = 1.0, yaw_bias: float = 0.0,
+def corrected_odometry(delta, scale: float = 1.0, yaw_bias: float = 0.0,
                        dt: float = 0.0) -> gtsam.Pose3:
-    """The measured step (4,4) rid of the wheel odometry's systematic errors:
+    """The measured step (4,4, or a Pose3) rid of the wheel odometry's systematic errors:
     ``M = (R_meas · Rz(−b·dt), s · t_meas)``, scale s, yaw-rate bias b (rad/s) over ``dt`` s."""
-    d = np.asarray(delta, dtype=float)
-    return gtsam.Pose3(gtsam.Rot3(d[:3, :3]).compose(gtsam.Rot3.Rz(-yaw_bias * dt)), scale * d[:3, 3])
+    if not isinstance(delta, gtsam.Pose3):
+        d = np.asarray(delta, dtype=float)
+        delta = gtsam.Pose3(gtsam.Rot3(d[:3, :3]), d[:3, 3])
+    R = delta.rotation()
+    if yaw_bias * dt != 0.0:   # (Rz(0) is the identity: composing it changes nothing)
+        R = R.compose(gtsam.Rot3.Rz(-yaw_bias * dt))
+    return gtsam.Pose3(R, scale * delta.translation())
 
 
-def wheel_odometry_error(T_prev: gtsam.Pose3, T_next: gtsam.Pose3, delta: np.ndarray,
+def wheel_odometry_error(T_prev: gtsam.Pose3, T_next: gtsam.Pose3, delta,
                          scale: float = 1.0, yaw_bias: float = 0.0, dt: float = 0.0,
                          jacobian: bool = False):
-    """Error (6,) ``Log(M⁻¹ · T_prev⁻¹ · T_next)`` of an odometry step corrected for the two
-    systematic errors of wheel odometry: the translation scaled by the scale s (tyre radius) and
-    the rotation rid of a yaw-rate bias b (rad/s) over the step's ``dt`` s,
-    ``M = (R_meas · Rz(−b·dt), s · t_meas)``. Jacobians w.r.t. T_prev (6,6), T_next (6,6)
-    (right perturbations), s (6,1) and b (6,1).
+    """Error (6,) ``Log(M⁻¹ · T_prev⁻¹ · T_next)`` of an odometry step (4,4, or a Pose3)
+    corrected for the two systematic errors of wheel odometry: the translation scaled by the
+    scale s (tyre radius) and the rotation rid of a yaw-rate bias b (rad/s) over the step's
+    ``dt`` s, ``M = (R_meas · Rz(−b·dt), s · t_meas)``. Jacobians w.r.t. T_prev (6,6), T_next
+    (6,6) (right perturbations), s (6,1) and b (6,1).
     """
-    t = np.asarray(delta, dtype=float)[:3, 3]
+    if not isinstance(delta, gtsam.Pose3):
+        d = np.asarray(delta, dtype=float)
+        delta = gtsam.Pose3(gtsam.Rot3(d[:3, :3]), d[:3, 3])
     M = corrected_odometry(delta, scale, yaw_bias, dt)
     D = T_prev.between(T_next)
     E = M.between(D)
@@ -185,14 +199,13 @@ def wheel_odometry_error(T_prev: gtsam.Pose3, T_next: gtsam.Pose3, delta: np.nda
     if not jacobian:
         return e, None
     J = gtsam.Pose3.LogmapDerivative(E)          # d Log(E · Exp(δ)) / dδ at δ = 0
-    H_next = J
     H_prev = -J @ D.inverse().AdjointMap()
     # M(s + δ) = M · Exp([0, R_Mᵀ t δ]) and M(b + δ) = M · Exp([0, 0, −dt δ, 0]); E = M⁻¹ D
     # then moves by Exp(−ξ) on the left, i.e. by −Ad(E⁻¹) ξ on the right
     Ad = J @ E.inverse().AdjointMap()
-    H_s = -(Ad @ np.concatenate([np.zeros(3), M.rotation().matrix().T @ t]))[:, None]
-    H_b = (Ad @ np.array([0.0, 0.0, dt, 0.0, 0.0, 0.0]))[:, None]
-    return e, (H_prev, H_next, H_s, H_b)
+    H_s = -(Ad[:, 3:] @ M.rotation().unrotate(delta.translation()))[:, None]
+    H_b = (dt * Ad[:, 2])[:, None]
+    return e, (H_prev, J, H_s, H_b)
 
 
 def wheel_odometry_factor(key_prev: int, key_next: int, delta: np.ndarray, sigma: np.ndarray, *,
@@ -200,7 +213,8 @@ def wheel_odometry_factor(key_prev: int, key_next: int, delta: np.ndarray, sigma
                           dt: float = 0.0) -> gtsam.CustomFactor:
     """Odometry between two poses with the wheel-odometry scale and/or yaw-rate bias as extra
     scalar variables (None: not estimated, s = 1 and b = 0)."""
-    d = np.asarray(delta, dtype=float).copy()
+    d = np.asarray(delta, dtype=float)
+    d = gtsam.Pose3(gtsam.Rot3(d[:3, :3]), d[:3, 3])
     model = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, dtype=float))
     # the estimated scalars, each with the index of its Jacobian in wheel_odometry_error's
     extra = [(k, i) for k, i in ((key_scale, 2), (key_bias, 3)) if k is not None]

@@ -403,19 +403,17 @@ class Localizer:
         if (w, h) != (self.camera.width, self.camera.height):
             raise ValueError(f"perception is {w}x{h} but the camera is "
                              f"{self.camera.width}x{self.camera.height}")
-        vis = self.index.visible(guess.matrix(), self.camera, max_range=max(cfg.border_range, cfg.light_range),
-                                 margin=cfg.image_margin)
+        vis = self.index.visible(guess.matrix(), self.camera, max_range=cfg.border_range,
+                                 margin=cfg.image_margin, light_range=cfg.light_range)
         lane_f, n_pts = None, 0
-        cam_xy = self.camera.T_world_camera(guess.matrix())[:2, 3]
-        pts = vis.points[np.linalg.norm(vis.points[:, :2] - cam_xy, axis=1) <= cfg.border_range]
-        lights = tuple(t for t in vis.lights if np.linalg.norm(t.center[:2] - cam_xy) <= cfg.light_range)
+        pts, lights = vis.points, vis.lights
         if len(pts) and cfg.occlusion_px > 0:
-            pts = pts[self._on_road(pts, guess, perception, cfg.occlusion_px)]
+            pts = pts[on_road(vis.uv, perception, cfg.occlusion_px)]
         if len(pts):
             cm = build_costmap(perception, cfg.costmap, cfg.costmap_config)
-            if cm.border.any():
+            if cm.border_grid.any():
                 pts = pts[subsample(len(pts), cfg.max_points)]
-                lane_f = lane_border_factor(X(k), pts, self.camera, cm.sample, cm.cap,
+                lane_f = lane_border_factor(X(k), pts, self.camera, cm, cm.cap,
                                             cfg.lane_sigma_px, cfg.lane_cauchy_k, point_weight(cfg, len(pts)))
                 n_pts = len(pts)
         light_fs, rejected = [], 0
@@ -436,15 +434,6 @@ class Localizer:
                 light_fs.append(light_factor(X(k), c, a.center, a.center_var, self.camera, cfg.light_cauchy_k))
         return lane_f, n_pts, light_fs, rejected
 
-    def _on_road(self, pts: np.ndarray, T: gtsam.Pose3, perception: PerceptionOutput, max_px: float) -> np.ndarray:
-        """(M,) bool: points whose projection lies within ``max_px`` of drivable area."""
-        dist, sc = road_distance(perception)
-        uv = self.camera.project(pts, T.matrix()).uv * sc
-        h, w = dist.shape
-        iu = np.clip(np.round(uv[:, 0]).astype(int), 0, w - 1)
-        iv = np.clip(np.round(uv[:, 1]).astype(int), 0, h - 1)
-        return dist[iv, iu] <= max_px * sc
-
 
 def light_innovation(camera: PinholeCamera, T: gtsam.Pose3, P: np.ndarray, center_world: np.ndarray,
                      detection_uv: np.ndarray, detection_var: np.ndarray, map_sigma: float = 0.3,
@@ -456,14 +445,13 @@ def light_innovation(camera: PinholeCamera, T: gtsam.Pose3, P: np.ndarray, cente
     position error (``map_sigma`` m at the light's depth, f·σ/depth px) + ``floor_px``². Inf
     when the light is behind the camera.
     """
-    proj = camera.project(np.asarray(center_world, dtype=float)[None], T.matrix(), jacobian=True)
-    if not proj.depth[0] > 0.1:
+    uv, depth, J = camera.project_point(center_world, T, jacobian=True)
+    if not depth > 0.1:
         return float("inf")
-    J = proj.jacobian[0]
     f = 0.5 * (camera.K[0, 0] + camera.K[1, 1])
     S = (J @ P @ J.T + np.diag(np.asarray(detection_var, dtype=float))
-         + ((f * map_sigma / proj.depth[0]) ** 2 + floor_px**2) * np.eye(2))
-    nu = np.asarray(detection_uv, dtype=float) - proj.uv[0]
+         + ((f * map_sigma / depth) ** 2 + floor_px**2) * np.eye(2))
+    nu = np.asarray(detection_uv, dtype=float) - uv
     return float(nu @ np.linalg.solve(S, nu))
 
 
@@ -478,16 +466,40 @@ def road_surface_factor(index: MapIndex, cfg: LocalizerConfig, key: int, guess: 
     return ground_factor(key, plane[0], plane[1], np.asarray(cfg.ground_sigma, dtype=float))
 
 
+def on_road(uv: np.ndarray, perception: PerceptionOutput, max_px: float) -> np.ndarray:
+    """(M,) bool: pixels ``uv`` (M,2) within ``max_px`` of drivable area (the occlusion filter)."""
+    dist, sc = road_distance(perception)
+    h, w = dist.shape
+    iu = np.clip(np.round(uv[:, 0] * sc).astype(int), 0, w - 1)
+    iv = np.clip(np.round(uv[:, 1] * sc).astype(int), 0, h - 1)
+    return dist[iv, iu] <= max_px * sc
+
+
 def road_distance(perception: PerceptionOutput, scale: float = 0.5) -> tuple[np.ndarray, float]:
     """Distance (px of a ``scale`` grid) of every pixel to the nearest drivable (arg-max direct
-    or alternative) pixel, and the scale."""
+    or alternative) pixel, and the scale.
+
+    The grid samples the drivable mask at the source pixels of OpenCV's nearest-neighbour
+    resize (``floor(i · W / Ws)``), so only those pixels' probabilities are compared."""
     import cv2
 
-    lane = (perception.probs[0] + perception.probs[1]) > perception.probs[2]
     w, h = perception.size
-    small = cv2.resize(lane.astype(np.uint8), (max(1, round(w * scale)), max(1, round(h * scale))),
-                       interpolation=cv2.INTER_NEAREST)
-    return cv2.distanceTransform((1 - small).astype(np.uint8), cv2.DIST_L2, 3), scale
+    ws, hs = max(1, round(w * scale)), max(1, round(h * scale))
+    cols = _nearest_sources(w, ws)
+    rows = _nearest_sources(h, hs)
+    p = perception.probs[:, rows][:, :, cols]
+    off_road = (p[0] + p[1] <= p[2]).view(np.uint8)
+    return cv2.distanceTransform(off_road, cv2.DIST_L2, 3), scale
+
+
+def _nearest_sources(n: int, m: int) -> slice | np.ndarray:
+    """Source indices of OpenCV's nearest-neighbour resize from n to m samples, ``floor(i·n/m)``
+    (a slice when they are evenly strided, the common case of an integer factor)."""
+    idx = np.minimum(np.floor(np.arange(m) * (n / m)).astype(int), n - 1)
+    step = n // m if m > 0 else 1
+    if step >= 1 and np.array_equal(idx, np.arange(m) * step):
+        return slice(0, step * (m - 1) + 1, step)
+    return idx
 
 
 def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception: PerceptionOutput,
@@ -529,7 +541,7 @@ def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception:
         pts = vis.points[subsample(len(vis.points), cfg.max_points)]
         graph = gtsam.NonlinearFactorGraph()
         weight = float(min(1.0, np.sqrt(cfg.single_frame_effective_points / max(len(pts), 1))))
-        graph.add(lane_border_factor(X(0), pts, camera, cm.sample, cm.cap, sig, cfg.lane_cauchy_k, weight))
+        graph.add(lane_border_factor(X(0), pts, camera, cm, cm.cap, sig, cfg.lane_cauchy_k, weight))
         graph.add(gtsam.PriorFactorPose3(X(0), T0, gtsam.noiseModel.Diagonal.Sigmas(prior)))
         ground_f = road_surface_factor(hd_index, cfg, X(0), T) if ground else None
         if ground_f is not None:
@@ -541,7 +553,7 @@ def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception:
         params = gtsam.LevenbergMarquardtParams.CeresDefaults()
         params.setMaxIterations(max_iterations)
         T = gtsam.LevenbergMarquardtOptimizer(graph, init, params).optimize().atPose3(X(0))
-        r, _ = lane_border_error(T, pts, camera, cm.sample, cm.cap, sig, cfg.lane_cauchy_k, weight=weight)
+        r, _ = lane_border_error(T, pts, camera, cm, cm.cap, sig, cfg.lane_cauchy_k, weight=weight)
     return T.matrix(), float(np.sum(r**2)), len(pts)
 
 

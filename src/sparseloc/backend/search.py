@@ -357,7 +357,7 @@ def _covariance(T: np.ndarray, pts: np.ndarray, camera: PinholeCamera, cm, confi
                 prior_sigma: np.ndarray) -> np.ndarray:
     """(6,6) (JᵀJ + Σ_prior⁻¹)⁻¹ of the fine stage's whitened residuals at ``T``."""
     weight = float(min(1.0, np.sqrt(config.single_frame_effective_points / max(len(pts), 1))))
-    _, J = lane_border_error(as_pose3(T), pts, camera, cm.sample, cm.cap, FINE_SIGMA_PX, config.lane_cauchy_k,
+    _, J = lane_border_error(as_pose3(T), pts, camera, cm, cm.cap, FINE_SIGMA_PX, config.lane_cauchy_k,
                              jacobian=True, weight=weight)
     info = J.T @ J + np.diag(1.0 / np.maximum(prior_sigma, 1e-9) ** 2)
     return np.linalg.inv(info)

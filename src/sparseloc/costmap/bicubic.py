@@ -18,22 +18,30 @@ _KEYS = 0.5 * np.array([[0.0, 2.0, 0.0, 0.0],
                         [-1.0, 0.0, 1.0, 0.0],
                         [2.0, -5.0, 4.0, -1.0],
                         [-1.0, 3.0, -3.0, 1.0]])
+_DPOW = np.array([[1.0], [2.0], [3.0]])   # d f^k / d f = k f^(k-1): rows k = 1, 2, 3
 
 
-def keys_weights(f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def keys_weights(f: np.ndarray, taps_first: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Keys (a = -0.5) weights and their derivatives for the taps floor(x) + (-1, 0, 1, 2).
 
     Args:
         f: (...,) fractional part x - floor(x) in [0, 1).
+        taps_first: return (4,...) arrays instead (the tap index first).
     Returns:
         w: (...,4) weights (sum to 1), dw: (...,4) d w / d x (sum to 0).
     """
     f = np.asarray(f, dtype=float)
-    f2 = f * f
-    one = np.ones_like(f)
-    powers = np.stack([one, f, f2, f2 * f], axis=-1)
-    dpowers = np.stack([np.zeros_like(f), one, 2.0 * f, 3.0 * f2], axis=-1)
-    return powers @ _KEYS, dpowers @ _KEYS
+    powers = np.empty((4,) + f.shape)
+    powers[0] = 1.0
+    powers[1] = f
+    np.multiply(f, f, out=powers[2])
+    np.multiply(powers[2], f, out=powers[3])
+    flat = powers.reshape(4, -1)
+    w = (_KEYS.T @ flat).reshape(powers.shape)
+    dw = ((_KEYS[1:] * _DPOW).T @ flat[:3]).reshape(powers.shape)
+    if taps_first:
+        return w, dw
+    return np.moveaxis(w, 0, -1), np.moveaxis(dw, 0, -1)
 
 
 def sample_bicubic(grid: np.ndarray, x: np.ndarray, y: np.ndarray,
@@ -55,25 +63,34 @@ def sample_bicubic(grid: np.ndarray, x: np.ndarray, y: np.ndarray,
     y = np.asarray(y, dtype=float).reshape(-1)
     h, w = grid.shape
     fill = float(fill)
+    with np.errstate(invalid="ignore"):
+        inside = (x >= 1.0) & (x <= w - 3.0) & (y >= 1.0) & (y <= h - 3.0)   # NaN -> False
+    n = int(np.count_nonzero(inside))
+    if n == len(x):
+        xs, ys = x, y
+    elif n == 0:
+        return np.full(x.shape, fill), np.zeros(x.shape), np.zeros(x.shape)
+    else:
+        xs, ys = x[inside], y[inside]
+    ix, iy = np.floor(xs), np.floor(ys)
+    # weights of both axes at once: rows are the taps -1 … 2, columns x then y
+    wts, dwts = keys_weights(np.concatenate([xs - ix, ys - iy]), taps_first=True)   # (4,2n)
+    wx, wy, dwx, dwy = wts[:, :n], wts[:, n:], dwts[:, :n], dwts[:, n:]
+    taps = (np.arange(-1, 3)[:, None] * w + np.arange(-1, 3)[None, :]).reshape(4, 4, 1)
+    base = iy.astype(np.intp) * w + ix.astype(np.intp)
+    # relative to fill: a neighbourhood that is all fill gives exactly fill and zero gradient
+    patch = np.ascontiguousarray(grid).ravel().take(taps + base).astype(float) - fill   # (4 rows, 4 cols, n)
+    along_x = (patch * wx).sum(axis=1)                                     # (4 rows, n)
+    d_along_x = (patch * dwx).sum(axis=1)
+    v = fill + (wy * along_x).sum(axis=0)
+    vx = (wy * d_along_x).sum(axis=0)
+    vy = (dwy * along_x).sum(axis=0)
+    if n == len(x):
+        return v, vx, vy
     value = np.full(x.shape, fill)
     gx = np.zeros(x.shape)
     gy = np.zeros(x.shape)
-    with np.errstate(invalid="ignore"):
-        inside = (x >= 1.0) & (x <= w - 3.0) & (y >= 1.0) & (y <= h - 3.0)   # NaN -> False
-    if not inside.any():
-        return value, gx, gy
-    xy = np.stack([x[inside], y[inside]])                   # (2,n)
-    i = np.floor(xy)
-    wts, dwts = keys_weights(xy - i)                        # (2,n,4)
-    i = i.astype(np.intp)
-    taps = (np.arange(-1, 3)[:, None] * w + np.arange(-1, 3)[None, :]).ravel()   # (16,) row-major
-    flat = np.ascontiguousarray(grid).ravel()
-    # relative to fill: a neighbourhood that is all fill gives exactly fill and zero gradient
-    patch = flat.take((i[1] * w + i[0])[:, None] + taps).reshape(-1, 4, 4).astype(float) - fill
-    along_x = patch @ np.stack([wts[0], dwts[0]], axis=2)  # (n,4 rows,2): value, d/dx per row
-    value[inside] += np.einsum("ni,ni->n", wts[1], along_x[:, :, 0])
-    gx[inside] = np.einsum("ni,ni->n", wts[1], along_x[:, :, 1])
-    gy[inside] = np.einsum("ni,ni->n", dwts[1], along_x[:, :, 0])
+    value[inside], gx[inside], gy[inside] = v, vx, vy
     return value, gx, gy
 
 

@@ -7,12 +7,14 @@ covers ``[-0.5, W - 0.5] × [-0.5, H - 0.5]``.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import gtsam
 import numpy as np
 
-from .se3 import as_matrix, as_pose3, inverse, pose, skew
+from .se3 import as_matrix, as_pose3, inverse, pose
 
 # Rotation that maps vehicle-frame axes into camera-frame axes for a camera looking forward:
 # camera x = -vehicle y, camera y = -vehicle z, camera z = vehicle x.
@@ -50,6 +52,37 @@ class Projection:
     depth: np.ndarray
     valid: np.ndarray
     jacobian: np.ndarray | None = None
+    _p_camera: np.ndarray | None = field(default=None, repr=False, compare=False)   # (N,3)
+    _camera: "PinholeCamera | None" = field(default=None, repr=False, compare=False)
+
+    def pullback(self, g: np.ndarray) -> np.ndarray:
+        """(N,6) ``g[n] · d uv[n] / dξ``: per-point row vectors (N,2) (e.g. the gradient of a
+        cost at ``uv``) pulled back to the pose, without forming the (N,2,6) Jacobian.
+
+        With ``p_c = R_cv p_v + t_cv``, ``p_v' = Exp(−ξ)·p_v ≈ p_v + [p_v]× ω − v``: the row
+        ``b = g · d uv / d p_c · R_cv`` (d/d p_v) gives ``d/dω = b × p_v`` and ``d/dv = −b``.
+        Points at depth ≤ 0 get garbage; mask them (their ``g`` = 0 gives 0).
+        """
+        cam, p_c = self._camera, self._p_camera
+        if cam is None or p_c is None:
+            raise ValueError("this Projection was not made by PinholeCamera.project")
+        g = np.asarray(g, dtype=float).reshape(-1, 2)
+        K = cam.K
+        z = p_c[:, 2]
+        inv_z = 1.0 / np.where(z > 1e-9, z, 1.0)
+        a = np.empty_like(p_c)
+        a[:, 0] = g[:, 0] * K[0, 0] * inv_z
+        a[:, 1] = (g[:, 0] * K[0, 1] + g[:, 1] * K[1, 1]) * inv_z
+        a[:, 2] = -(a[:, 0] * p_c[:, 0] + a[:, 1] * p_c[:, 1]) * inv_z
+        R_cv, t_cv = cam._camera_from_vehicle
+        b = a @ R_cv                                   # (N,3) d/d p_v
+        p_v = (p_c - t_cv) @ R_cv
+        out = np.empty((len(p_c), 6))
+        out[:, 0] = b[:, 1] * p_v[:, 2] - b[:, 2] * p_v[:, 1]
+        out[:, 1] = b[:, 2] * p_v[:, 0] - b[:, 0] * p_v[:, 2]
+        out[:, 2] = b[:, 0] * p_v[:, 1] - b[:, 1] * p_v[:, 0]
+        out[:, 3:] = -b
+        return out
 
 
 @dataclass(frozen=True)
@@ -105,6 +138,48 @@ class PinholeCamera:
         return ((uv[:, 0] >= lo) & (uv[:, 0] <= self.width - 0.5 - margin)
                 & (uv[:, 1] >= lo) & (uv[:, 1] <= self.height - 0.5 - margin))
 
+    @cached_property
+    def _camera_from_vehicle(self) -> tuple[np.ndarray, np.ndarray]:
+        """(R_camera_vehicle (3,3), t_camera_vehicle (3,)) of the extrinsic's inverse."""
+        T_cv = inverse(self.T_vehicle_camera.matrix())
+        return T_cv[:3, :3].copy(), T_cv[:3, 3].copy()
+
+    def project_point(self, point_world: np.ndarray, T_world_vehicle, jacobian: bool = False
+                      ) -> tuple[np.ndarray, float, np.ndarray | None]:
+        """One point: pixel (2,), depth (m) and d(uv)/dξ (2,6) (or None) as :meth:`project`
+        gives them, with the small-matrix arithmetic of a single point (a traffic light)."""
+        # plain floats: for one point, numpy's per-operation overhead would dominate
+        M = as_matrix(T_world_vehicle).tolist()
+        (r00, r01, r02, r10, r11, r12, r20, r21, r22), (c0, c1, c2) = self._camera_from_vehicle_floats
+        X, Y, Z = (float(v) for v in np.asarray(point_world, dtype=float).reshape(3))
+        q = (X - M[0][3], Y - M[1][3], Z - M[2][3])
+        v0 = M[0][0] * q[0] + M[1][0] * q[1] + M[2][0] * q[2]      # p_v = R_wvᵀ (X − t_wv)
+        v1 = M[0][1] * q[0] + M[1][1] * q[1] + M[2][1] * q[2]
+        v2 = M[0][2] * q[0] + M[1][2] * q[1] + M[2][2] * q[2]
+        x = r00 * v0 + r01 * v1 + r02 * v2 + c0
+        y = r10 * v0 + r11 * v1 + r12 * v2 + c1
+        z = r20 * v0 + r21 * v1 + r22 * v2 + c2
+        (fx, s, cx), (_, fy, cy) = self.K[0].tolist(), self.K[1].tolist()
+        inv_z = 1.0 / z if z > 1e-9 else 1.0
+        xn, yn = x * inv_z, y * inv_z
+        uv = np.array([fx * xn + s * yn + cx, fy * yn + cy])
+        if not jacobian:
+            return uv, z, None
+        rows = []
+        for a0, a1, a2 in ((fx * inv_z, s * inv_z, -(fx * xn + s * yn) * inv_z),   # d u / d p_c
+                           (0.0, fy * inv_z, -fy * yn * inv_z)):                   # d v / d p_c
+            b0 = a0 * r00 + a1 * r10 + a2 * r20                                   # · R_cv: d / d p_v
+            b1 = a0 * r01 + a1 * r11 + a2 * r21
+            b2 = a0 * r02 + a1 * r12 + a2 * r22
+            # p_v' ≈ p_v + [p_v]× ω − v (see Projection.pullback)
+            rows.append((b1 * v2 - b2 * v1, b2 * v0 - b0 * v2, b0 * v1 - b1 * v0, -b0, -b1, -b2))
+        return uv, z, np.array(rows)
+
+    @cached_property
+    def _camera_from_vehicle_floats(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        R, t = self._camera_from_vehicle
+        return tuple(R.ravel().tolist()), tuple(t.tolist())
+
     def project(self, points_world: np.ndarray, T_world_vehicle, *, margin: float = 0.0,
                 min_depth: float = 0.1, jacobian: bool = False) -> Projection:
         """Project world points for a vehicle pose.
@@ -114,33 +189,26 @@ class PinholeCamera:
             T_world_vehicle: vehicle pose (Pose3 or 4×4).
             margin: pixels kept free at each image side for ``valid``.
             min_depth: points closer than this (m, along the optical axis) are not valid.
-            jacobian: also return d(uv)/dξ (N,2,6), right perturbation of the vehicle pose.
+            jacobian: also return d(uv)/dξ (N,2,6), right perturbation of the vehicle pose
+                (:meth:`Projection.pullback` gives a row vector times it without forming it).
         """
         X = np.asarray(points_world, dtype=float).reshape(-1, 3)
-        T_vehicle_world = inverse(as_matrix(T_world_vehicle))
-        p_v = X @ T_vehicle_world[:3, :3].T + T_vehicle_world[:3, 3]
-        T_cv = inverse(self.T_vehicle_camera.matrix())
-        R_cv = T_cv[:3, :3]
-        p_c = p_v @ R_cv.T + T_cv[:3, 3]
+        M = as_matrix(T_world_vehicle)
+        R_cv, t_cv = self._camera_from_vehicle
+        R_cw = R_cv @ M[:3, :3].T                      # camera from world
+        p_c = X @ R_cw.T + (t_cv - R_cw @ M[:3, 3])
         z = p_c[:, 2]
-        safe_z = np.where(z > 1e-9, z, 1.0)
-        xn = p_c[:, 0] / safe_z
-        yn = p_c[:, 1] / safe_z
+        inv_z = 1.0 / np.where(z > 1e-9, z, 1.0)
+        xn = p_c[:, 0] * inv_z
+        yn = p_c[:, 1] * inv_z
         K = self.K
-        uv = np.stack([K[0, 0] * xn + K[0, 1] * yn + K[0, 2], K[1, 1] * yn + K[1, 2]], axis=1)
+        uv = np.empty((len(X), 2))
+        uv[:, 0] = K[0, 0] * xn + K[0, 1] * yn + K[0, 2]
+        uv[:, 1] = K[1, 1] * yn + K[1, 2]
         valid = (z > min_depth) & self.inside(uv, margin)
-        J = None
-        if jacobian:
-            # d(uv)/d(p_c): perspective division then intrinsics.
-            inv_z = 1.0 / safe_z
-            d_n = np.zeros((len(X), 2, 3))
-            d_n[:, 0, 0] = inv_z
-            d_n[:, 0, 2] = -xn * inv_z
-            d_n[:, 1, 1] = inv_z
-            d_n[:, 1, 2] = -yn * inv_z
-            d_uv_dpc = np.einsum("ij,njk->nik", K[:2, :2], d_n)
-            # d(p_v)/dξ for T_wv·Exp(ξ): p_v' = Exp(-ξ)·p_v ≈ p_v + [p_v]× ω − v.
-            d_pv = np.concatenate([skew(p_v), np.broadcast_to(-np.eye(3), (len(X), 3, 3))], axis=2)
-            d_pc = np.einsum("ij,njk->nik", R_cv, d_pv)
-            J = np.einsum("nij,njk->nik", d_uv_dpc, d_pc)
-        return Projection(uv=uv, depth=z, valid=valid, jacobian=J)
+        proj = Projection(uv=uv, depth=z, valid=valid, _p_camera=p_c, _camera=self)
+        if not jacobian:
+            return proj
+        J = np.stack([proj.pullback(np.broadcast_to([1.0, 0.0], uv.shape)),
+                      proj.pullback(np.broadcast_to([0.0, 1.0], uv.shape))], axis=1)
+        return dataclasses.replace(proj, jacobian=J)

@@ -161,12 +161,13 @@ class MapIndex:
         return n, float(-n @ c)
 
     def visible(self, T_world_vehicle, camera: PinholeCamera, max_range: float = 50.0,
-                margin: float = 0.0) -> VisibleMap:
+                margin: float = 0.0, light_range: float | None = None) -> VisibleMap:
         """Lane-border points and traffic lights inside the camera frustum within range.
 
         A point is visible when it projects inside the image (shrunk by ``margin`` px) and lies
         in front of the camera no farther than ``max_range`` (horizontal distance from the
-        camera). A light is visible when its centre is, and its lamps face the camera.
+        camera). A light is visible when its centre is, within ``light_range`` (default
+        ``max_range``), and its lamps face the camera.
         """
         T_wc = camera.T_world_camera(as_matrix(T_world_vehicle))
         c = T_wc[:3, 3]
@@ -185,7 +186,8 @@ class MapIndex:
         lights: tuple[TrafficLight, ...] = ()
         light_uv = np.zeros((0, 2))
         if self._light_tree is not None:
-            li = np.asarray(self._light_tree.query_ball_point(c[:2], max_range), dtype=np.int64)
+            li = np.asarray(self._light_tree.query_ball_point(
+                c[:2], max_range if light_range is None else light_range), dtype=np.int64)
             if len(li):
                 lp = camera.project(self.light_centers[li], T_world_vehicle, margin=margin)
                 to_cam = c[None, :2] - self.light_centers[li, :2]
