@@ -457,7 +457,7 @@ def test_road_distance_is_the_transform_of_the_nearest_resized_mask(hw):
     # resize keeps; it must equal resizing the full-resolution drivable mask itself
     import cv2
 
-    from sparseloc.backend.localizer import road_distance
+    from sparseloc.backend.occlusion import road_distance
     from sparseloc.observation import PerceptionOutput
 
     h, w = hw
@@ -473,3 +473,28 @@ def test_road_distance_is_the_transform_of_the_nearest_resized_mask(hw):
     got, scale = road_distance(per)
     assert scale == 0.5
     np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_occlusion_filter_on_a_box_equals_the_whole_image(seed):
+    # on_road transforms only the box around the points, grown by the farthest pixel that can
+    # count; the test must be that of the distance over the whole image
+    import cv2
+
+    from sparseloc.backend.occlusion import on_road, road_distance
+    from sparseloc.observation import PerceptionOutput
+
+    rng = np.random.default_rng(seed)
+    h, w = 360, 640
+    blobs = cv2.GaussianBlur(rng.normal(size=(h, w)).astype(np.float32), (0, 0), 6.0)
+    probs = np.stack([np.where(blobs > 0.08, 0.8, 0.1), np.full((h, w), 0.05),
+                      np.where(blobs > 0.08, 0.15, 0.85)]).astype(np.float32)
+    per = PerceptionOutput(probs, np.full((h, w), 0.1, np.float32))
+    uv = np.column_stack([rng.uniform(100, 500, 300), rng.uniform(200, 359, 300)])
+    full, sc = road_distance(per)
+    iu = np.clip(np.round(uv[:, 0] * sc).astype(int), 0, full.shape[1] - 1)
+    iv = np.clip(np.round(uv[:, 1] * sc).astype(int), 0, full.shape[0] - 1)
+    for max_px in (3.0, 10.0, 16.0):
+        want = full[iv, iu] <= max_px * sc
+        assert 0 < want.sum() < len(want)
+        np.testing.assert_array_equal(on_road(uv, per, max_px), want)

@@ -73,11 +73,11 @@ class CachedPerception:
                                                            for f in DET_FIELDS}))
 
 
-def drive_mae(drive: Path, cache: Path) -> dict:
+def drive_mae(drive: Path, cache: Path, changes: dict) -> dict:
     seq = read_lyft_sequence(drive)
     hd, _ = read_map(seq.map_path, None, seq.map_origin)
     index = MapIndex(hd)
-    configs = {"d+": LocalizerConfig.default(), "d": LocalizerConfig.default(costmap="d")}
+    configs = {"d+": LocalizerConfig.default(**changes), "d": LocalizerConfig.default(costmap="d", **changes)}
     out = {}
     for source in ("network", "oracle"):
         per = (CachedPerception(seq, cache / drive.name) if source == "network"
@@ -99,8 +99,11 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--compare", type=Path)
     ap.add_argument("--tolerance", type=float, default=0.02, help="largest relative MAE change (default 2 %%)")
+    ap.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                    help="LocalizerConfig fields to change (VALUE as JSON), e.g. relinearize_threshold=0.01")
     args = ap.parse_args()
-    res = {d.name: drive_mae(d, args.cache) for d in args.drives}
+    changes = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
+    res = {d.name: drive_mae(d, args.cache, changes) for d in args.drives}
     args.out.write_text(json.dumps(res, indent=2))
     if args.compare is None:
         return

@@ -192,6 +192,13 @@ def wheel_odometry_error(T_prev: gtsam.Pose3, T_next: gtsam.Pose3, delta,
     if not isinstance(delta, gtsam.Pose3):
         d = np.asarray(delta, dtype=float)
         delta = gtsam.Pose3(gtsam.Rot3(d[:3, :3]), d[:3, 3])
+    return _wheel_odometry_error(T_prev, T_next, delta, delta.rotation().unrotate(delta.translation()),
+                                 scale, yaw_bias, dt, jacobian)
+
+
+def _wheel_odometry_error(T_prev, T_next, delta: gtsam.Pose3, Rt_t: np.ndarray, scale: float,
+                          yaw_bias: float, dt: float, jacobian: bool):
+    """:func:`wheel_odometry_error` with ``Rt_t`` = R_measᵀ t_meas (3,) given (a factor keeps it)."""
     M = corrected_odometry(delta, scale, yaw_bias, dt)
     D = T_prev.between(T_next)
     E = M.between(D)
@@ -203,7 +210,9 @@ def wheel_odometry_error(T_prev: gtsam.Pose3, T_next: gtsam.Pose3, delta,
     # M(s + δ) = M · Exp([0, R_Mᵀ t δ]) and M(b + δ) = M · Exp([0, 0, −dt δ, 0]); E = M⁻¹ D
     # then moves by Exp(−ξ) on the left, i.e. by −Ad(E⁻¹) ξ on the right
     Ad = J @ E.inverse().AdjointMap()
-    H_s = -(Ad[:, 3:] @ M.rotation().unrotate(delta.translation()))[:, None]
+    # R_Mᵀ t = Rz(b·dt) R_measᵀ t
+    RMt = Rt_t if yaw_bias * dt == 0.0 else gtsam.Rot3.Rz(yaw_bias * dt).rotate(Rt_t)
+    H_s = -(Ad[:, 3:] @ RMt)[:, None]
     H_b = (dt * Ad[:, 2])[:, None]
     return e, (H_prev, J, H_s, H_b)
 
@@ -215,6 +224,7 @@ def wheel_odometry_factor(key_prev: int, key_next: int, delta: np.ndarray, sigma
     scalar variables (None: not estimated, s = 1 and b = 0)."""
     d = np.asarray(delta, dtype=float)
     d = gtsam.Pose3(gtsam.Rot3(d[:3, :3]), d[:3, 3])
+    Rt_t = d.rotation().unrotate(d.translation())
     model = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, dtype=float))
     # the estimated scalars, each with the index of its Jacobian in wheel_odometry_error's
     extra = [(k, i) for k, i in ((key_scale, 2), (key_bias, 3)) if k is not None]
@@ -223,8 +233,8 @@ def wheel_odometry_factor(key_prev: int, key_next: int, delta: np.ndarray, sigma
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         s = values.atDouble(key_scale) if key_scale is not None else 1.0
         b = values.atDouble(key_bias) if key_bias is not None else 0.0
-        e, H = wheel_odometry_error(values.atPose3(key_prev), values.atPose3(key_next), d, s, b, dt,
-                                    jacobian=jacobians is not None)
+        e, H = _wheel_odometry_error(values.atPose3(key_prev), values.atPose3(key_next), d, Rt_t, s, b, dt,
+                                     jacobians is not None)
         if jacobians is not None:
             jacobians[0], jacobians[1] = H[0], H[1]
             for j, (_, i) in enumerate(extra, start=2):

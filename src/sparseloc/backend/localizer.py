@@ -11,6 +11,7 @@ pose comes out with its 6×6 marginal covariance.
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass, field
 
 import gtsam
@@ -30,6 +31,7 @@ from .factors import (
     odometry_factor,
     wheel_odometry_factor,
 )
+from .occlusion import on_road
 
 # Standard deviations of a prior pose as a GNSS receiver gives it: [roll, pitch, yaw] rad, [x, y, z] m.
 DEFAULT_PRIOR_SIGMA = np.array([np.radians(1.0), np.radians(1.0), np.radians(3.0), 1.0, 1.0, 0.3])
@@ -235,6 +237,9 @@ class Localizer:
         self._k = -1
         self._smoother = None
         self._last_pose: gtsam.Pose3 | None = None
+        # seconds spent per stage of step() (road plane, map query, occlusion filter, cost map,
+        # lights, smoother update, covariance and cost), summed over steps: set to {} to keep
+        self.timings: dict[str, float] | None = None
 
     # -- set-up -------------------------------------------------------------------------------
     def initialize(self, timestamp: float, T_world_vehicle, sigma: np.ndarray = DEFAULT_PRIOR_SIGMA,
@@ -269,6 +274,13 @@ class Localizer:
         params.setRelinearizeThreshold(self.config.relinearize_threshold)
         params.relinearizeSkip = 1
         return gtsam.IncrementalFixedLagSmoother(float(self.config.window - 1) + 0.5, params)
+
+    def _tick(self, stage: str, since: float) -> float:
+        """Add the time since ``since`` to ``timings[stage]`` (when timings are kept); now."""
+        now = time.perf_counter()
+        if self.timings is not None:
+            self.timings[stage] = self.timings.get(stage, 0.0) + now - since
+        return now
 
     @property
     def initialized(self) -> bool:
@@ -330,9 +342,11 @@ class Localizer:
         if cfg.estimate_yaw_bias:
             stamps.insert((B, float(k)))
 
+        t0 = time.perf_counter()
         ground_f = road_surface_factor(self.index, cfg, X(k), guess)
         if ground_f is not None:
             graph.add(ground_f)
+        t0 = self._tick("road plane", t0)
 
         n_pts, n_lights, n_rejected, lane_f, light_fs = 0, 0, 0, None, []
         if perception is not None:
@@ -345,6 +359,7 @@ class Localizer:
         frame_graph = gtsam.NonlinearFactorGraph(graph)   # this frame's factors but the odometry
         if odo_f is not None:
             graph.add(odo_f)
+        t0 = time.perf_counter()
         try:
             self._smoother.update(graph, values, stamps)
             for _ in range(max(0, cfg.iterations - 1)):
@@ -355,6 +370,7 @@ class Localizer:
             # marginalisation: start a new window at the predicted pose, with its predicted
             # covariance as the prior, and go on (dead reckoning while nothing else constrains it)
             est = self._restart(k, guess, P_guess, frame_graph, stamps)
+        t0 = self._tick("smoother update", t0)
         T = est.atPose3(X(k))
         try:
             cov = np.asarray(self._smoother.marginalCovariance(X(k)))
@@ -370,6 +386,7 @@ class Localizer:
         if cfg.estimate_yaw_bias:
             self.yaw_bias = float(est.atDouble(B))
         self._last_t = float(timestamp)
+        self._tick("covariance and cost", t0)
         return PoseEstimate(float(timestamp), T.matrix(), cov, n_pts, n_lights, float(cost), n_rejected)
 
     def _add_scalar_priors(self, graph, values, scale: float, yaw_bias: float) -> None:
@@ -403,14 +420,18 @@ class Localizer:
         if (w, h) != (self.camera.width, self.camera.height):
             raise ValueError(f"perception is {w}x{h} but the camera is "
                              f"{self.camera.width}x{self.camera.height}")
+        t0 = time.perf_counter()
         vis = self.index.visible(guess.matrix(), self.camera, max_range=cfg.border_range,
                                  margin=cfg.image_margin, light_range=cfg.light_range)
+        t0 = self._tick("map query", t0)
         lane_f, n_pts = None, 0
         pts, lights = vis.points, vis.lights
         if len(pts) and cfg.occlusion_px > 0:
             pts = pts[on_road(vis.uv, perception, cfg.occlusion_px)]
+            t0 = self._tick("occlusion filter", t0)
         if len(pts):
             cm = build_costmap(perception, cfg.costmap, cfg.costmap_config)
+            t0 = self._tick("cost map", t0)
             if cm.border_grid.any():
                 pts = pts[subsample(len(pts), cfg.max_points)]
                 lane_f = lane_border_factor(X(k), pts, self.camera, cm, cm.cap,
@@ -432,6 +453,7 @@ class Localizer:
                         continue
                     self._strikes.pop(a.light_id, None)   # only refusals in a row count
                 light_fs.append(light_factor(X(k), c, a.center, a.center_var, self.camera, cfg.light_cauchy_k))
+        self._tick("lights", t0)
         return lane_f, n_pts, light_fs, rejected
 
 
@@ -464,42 +486,6 @@ def road_surface_factor(index: MapIndex, cfg: LocalizerConfig, key: int, guess: 
     if plane is None:
         return None
     return ground_factor(key, plane[0], plane[1], np.asarray(cfg.ground_sigma, dtype=float))
-
-
-def on_road(uv: np.ndarray, perception: PerceptionOutput, max_px: float) -> np.ndarray:
-    """(M,) bool: pixels ``uv`` (M,2) within ``max_px`` of drivable area (the occlusion filter)."""
-    dist, sc = road_distance(perception)
-    h, w = dist.shape
-    iu = np.clip(np.round(uv[:, 0] * sc).astype(int), 0, w - 1)
-    iv = np.clip(np.round(uv[:, 1] * sc).astype(int), 0, h - 1)
-    return dist[iv, iu] <= max_px * sc
-
-
-def road_distance(perception: PerceptionOutput, scale: float = 0.5) -> tuple[np.ndarray, float]:
-    """Distance (px of a ``scale`` grid) of every pixel to the nearest drivable (arg-max direct
-    or alternative) pixel, and the scale.
-
-    The grid samples the drivable mask at the source pixels of OpenCV's nearest-neighbour
-    resize (``floor(i · W / Ws)``), so only those pixels' probabilities are compared."""
-    import cv2
-
-    w, h = perception.size
-    ws, hs = max(1, round(w * scale)), max(1, round(h * scale))
-    cols = _nearest_sources(w, ws)
-    rows = _nearest_sources(h, hs)
-    p = perception.probs[:, rows][:, :, cols]
-    off_road = (p[0] + p[1] <= p[2]).view(np.uint8)
-    return cv2.distanceTransform(off_road, cv2.DIST_L2, 3), scale
-
-
-def _nearest_sources(n: int, m: int) -> slice | np.ndarray:
-    """Source indices of OpenCV's nearest-neighbour resize from n to m samples, ``floor(i·n/m)``
-    (a slice when they are evenly strided, the common case of an integer factor)."""
-    idx = np.minimum(np.floor(np.arange(m) * (n / m)).astype(int), n - 1)
-    step = n // m if m > 0 else 1
-    if step >= 1 and np.array_equal(idx, np.arange(m) * step):
-        return slice(0, step * (m - 1) + 1, step)
-    return idx
 
 
 def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception: PerceptionOutput,

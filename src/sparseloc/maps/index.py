@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import cached_property
 
+import math
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -154,10 +156,19 @@ class MapIndex:
         P = self.points[idx]
         c = P.mean(axis=0)
         q = P[:, :2] - c[:2]
-        if np.sqrt(max(np.linalg.eigvalsh(q.T @ q / len(q))[0], 0.0)) < min_spread:
+        # 2×2 scatter and its smaller eigenvalue in closed form (a lstsq/eigvalsh call costs more
+        # than the arithmetic here, and this runs every frame)
+        (sxx, sxy), (_, syy) = (q.T @ q).tolist()
+        half_tr, half_diff = 0.5 * (sxx + syy), 0.5 * (sxx - syy)
+        lam_min = half_tr - math.sqrt(half_diff * half_diff + sxy * sxy)
+        if math.sqrt(max(lam_min / len(q), 0.0)) < min_spread:
             return None
-        (a, b), *_ = np.linalg.lstsq(q, P[:, 2] - c[2], rcond=None)
-        n = np.array([-a, -b, 1.0]) / np.sqrt(a * a + b * b + 1.0)
+        # least squares z = a·x + b·y through the centred points: the normal equations, well
+        # conditioned here (the spread check bounds the smaller eigenvalue)
+        zx, zy = (q.T @ (P[:, 2] - c[2])).tolist()
+        det = sxx * syy - sxy * sxy
+        a, b = (syy * zx - sxy * zy) / det, (sxx * zy - sxy * zx) / det
+        n = np.array([-a, -b, 1.0]) / math.sqrt(a * a + b * b + 1.0)
         return n, float(-n @ c)
 
     def visible(self, T_world_vehicle, camera: PinholeCamera, max_range: float = 50.0,
