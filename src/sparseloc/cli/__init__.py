@@ -398,6 +398,46 @@ def reproduce_cmd(out, quick, seed, checkpoint, no_ablation) -> None:
     _reproduce(out, quick, seed, checkpoint, ablation=not no_ablation)
 
 
+@main.command("robustness")
+@click.option("--out", required=True, type=click.Path(file_okay=False), metavar="DIR",
+              help="Folder for the drives, runs and table (reused by a rerun).")
+@click.option("--seed", default=31, show_default=True, help="Seed of the drive every condition repeats.")
+@click.option("--length-km", default=1.0, show_default=True, help="Length of that drive.")
+@click.option("--condition", "conditions", multiple=True, metavar="ROW",
+              help="Only this row (repeatable; default all): clean, night, rain, low-sun, heavy-traffic, "
+                   "worn-paint, moved-light, missing-light, missing-border, shifted-border, weak-imu, wheel-slip.")
+@click.option("--checkpoint", default=None, metavar="CKPT", help="Network checkpoint (default: the shipped one).")
+@click.option("--oracle-only", is_flag=True, help="Leave out the network (about 1 min per row instead of 5).")
+@threads_option
+def robustness_cmd(out, seed, length_km, conditions, checkpoint, oracle_only) -> None:
+    """Where the method breaks: the default pose graph under harder worlds.
+
+    \b
+    One drive (the same city and route for every row) under each condition of
+    sparseloc.sim.conditions.ROBUSTNESS_CONDITIONS (clean, night, rain, low sun, heavy traffic,
+    worn paint, a light moved 5 m, a light missing, a border missing, a border shifted 0.5 m, an
+    odometry without IMU, a wheel-slip burst), localized with D+ and D from the shipped network
+    and from the oracle. Writes
+      DIR/robustness.md    a table per perception source, the drive's command beside each row
+      DIR/robustness.json  the same numbers
+      DIR/robustness.png   max |lat| per condition
+      DIR/drives/<row>/    each condition's drive; DIR/runs/<row>/ its results
+    A rerun reuses every drive and run whose inputs did not change (DIR/cache.json).
+    """
+    from pathlib import Path
+
+    from ..experiments.robustness import RobustnessConfig, robustness, robustness_markdown
+
+    checked_out(out)
+    from ..sim.conditions import ROBUSTNESS_CONDITIONS
+
+    cfg = RobustnessConfig(seed=seed, length_km=length_km, conditions=tuple(conditions) or tuple(ROBUSTNESS_CONDITIONS),
+                           checkpoint=checkpoint, network=not oracle_only)
+    rep = robustness(Path(out), cfg, log=lambda s: click.echo(s, err=True))
+    click.echo(robustness_markdown(rep, ("oracle",) if oracle_only else ("network", "oracle")))
+    click.echo(f"table: {Path(out) / 'robustness.md'}")
+
+
 @main.command("demo")
 @click.option("--out", default="out/demo", show_default=True, type=click.Path(file_okay=False), metavar="DIR",
               help="Folder for the report.")

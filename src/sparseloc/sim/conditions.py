@@ -151,7 +151,7 @@ ROBUSTNESS_CONDITIONS: Mapping[str, tuple[str, ...]] = {
     "low-sun": ("low-sun",),
     "heavy-traffic": ("traffic=heavy",),
     "worn-paint": ("worn-paint=0.3",),
-    "moved-light": ("moved-light=4",),
+    "moved-light": ("moved-light=5",),
     "missing-light": ("missing-light",),
     "missing-border": ("missing-border",),
     "shifted-border": ("shifted-border=0.5",),
