@@ -7,6 +7,7 @@ gradient. Grid coordinates: sample (x, y) of ``grid[y, x]`` at integer positions
 
 from __future__ import annotations
 
+import functools
 import math
 
 import cv2
@@ -124,21 +125,29 @@ def pad_to_constant(img: np.ndarray, ramp: float, value: float) -> tuple[np.ndar
     p = pad_width(ramp)
     out = cv2.copyMakeBorder(np.ascontiguousarray(img, dtype=np.float32), p, p, p, p,
                              cv2.BORDER_REPLICATE)
-    ramp = max(float(ramp), 1e-9)
+    top, bottom, left, right = _ramp_weights(h, w, p, max(float(ramp), 1e-9), float(value))
+    for region, (keep, add) in ((out[:p], top), (out[p + h:], bottom), (out[p:p + h, :p], left),
+                                (out[p:p + h, p + w:], right)):
+        region *= keep
+        region += add
+    return out, p
+
+
+@functools.lru_cache(maxsize=32)
+def _ramp_weights(h: int, w: int, p: int, ramp: float, value: float):
+    """The padding's blend weights of an (h,w) image, per region (top, bottom, left, right):
+    (1 − s, value·s) float32, read-only (the same every frame of a camera, so kept)."""
     # smoothstep is monotone, so s(max(dx, dy)) = max(s(dx), s(dy)): two 1-D weight vectors
     sx = _smoothstep(_outside(w, p) / ramp).astype(np.float32)      # (W+2P,)
     sy = _smoothstep(_outside(h, p) / ramp).astype(np.float32)      # (H+2P,)
     c = np.float32(value)
-
-    def blend(region: np.ndarray, s: np.ndarray) -> None:
-        region *= 1.0 - s
-        region += c * s
-
-    blend(out[:p], np.maximum(sy[:p, None], sx[None, :]))
-    blend(out[p + h:], np.maximum(sy[p + h:, None], sx[None, :]))
-    blend(out[p:p + h, :p], sx[None, :p])
-    blend(out[p:p + h, p + w:], sx[None, p + w:])
-    return out, p
+    out = []
+    for s in (np.maximum(sy[:p, None], sx[None, :]), np.maximum(sy[p + h:, None], sx[None, :]),
+              sx[None, :p], sx[None, p + w:]):
+        keep, add = 1.0 - s, c * s
+        keep.flags.writeable = add.flags.writeable = False
+        out.append((keep, add))
+    return tuple(out)
 
 
 def _outside(n: int, p: int) -> np.ndarray:
