@@ -216,3 +216,32 @@ def test_ground_error_is_height_and_tilt_and_its_jacobian_matches_finite_differe
     v.insert(1, T)
     e, _ = ground_error(T, n, d)
     assert f.error(v) == pytest.approx(0.5 * np.sum((e / [0.01, 0.02, 0.05]) ** 2))
+
+
+def test_compiled_wheel_odometry_matches_gtsams_arithmetic():
+    # the factor's compiled residual and Jacobians against wheel_odometry_error (GTSAM's Pose3
+    # between / Logmap / LogmapDerivative / AdjointMap), residual rotations from 1e-9 rad to 2 rad
+    from sparseloc.backend.factors import wheel_odometry_error
+    from sparseloc.backend.kernels import wheel_odometry_residual
+
+    rng = np.random.default_rng(7)
+    e, H = np.empty(6), np.empty((6, 14))
+    for _ in range(300):
+        A = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3) * 20)
+        d = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3) * 0.02), np.array([1.5, 0.01, 0.0]) + rng.normal(size=3) * 0.1)
+        w = rng.normal(size=3)
+        w *= 10 ** rng.uniform(-9, 0.3) / np.linalg.norm(w)
+        s, b, dt = 1 + rng.normal() * 0.02, rng.normal() * 1e-3, 0.2
+        M = gtsam.Pose3(d.rotation().compose(gtsam.Rot3.Rz(-b * dt)), s * d.translation())
+        B = A.compose(M).compose(gtsam.Pose3(gtsam.Rot3.Expmap(w), rng.normal(size=3) * 0.05))
+        e0, H0 = wheel_odometry_error(A, B, d, s, b, dt, jacobian=True)
+        assert wheel_odometry_residual(A.matrix(), B.matrix(), d.rotation().matrix(), np.asarray(d.translation()),
+                                       s, b, dt, True, e, H)
+        np.testing.assert_allclose(e, e0, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(H, np.hstack(H0), rtol=0, atol=1e-11)
+    # a residual of half a turn is left to GTSAM (False, nothing written)
+    A = gtsam.Pose3()
+    B = gtsam.Pose3(gtsam.Rot3.Rz(np.pi - 1e-3), np.zeros(3))
+    e[:] = 7.0
+    assert not wheel_odometry_residual(A.matrix(), B.matrix(), np.eye(3), np.zeros(3), 1.0, 0.0, 0.2, True, e, H)
+    assert np.all(e == 7.0)

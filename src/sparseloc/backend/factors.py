@@ -24,7 +24,7 @@ import numpy as np
 
 from ..costmap import CostMap
 from ..geometry import PinholeCamera, as_matrix
-from .kernels import lane_border_residuals
+from .kernels import lane_border_residuals, wheel_odometry_residual
 
 
 def cauchy_whiten(r: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
@@ -230,11 +230,20 @@ def wheel_odometry_factor(key_prev: int, key_next: int, delta: np.ndarray, sigma
     extra = [(k, i) for k, i in ((key_scale, 2), (key_bias, 3)) if k is not None]
     keys = [key_prev, key_next] + [k for k, _ in extra]
 
+    R_meas, t_meas = d.rotation().matrix(), np.asarray(d.translation(), dtype=float)
+    e_buf, H_buf = np.empty(6), np.empty((6, 14))
+
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         s = values.atDouble(key_scale) if key_scale is not None else 1.0
         b = values.atDouble(key_bias) if key_bias is not None else 0.0
-        e, H = _wheel_odometry_error(values.atPose3(key_prev), values.atPose3(key_next), d, Rt_t, s, b, dt,
-                                     jacobians is not None)
+        A, B = values.atPose3(key_prev), values.atPose3(key_next)
+        # the compiled arithmetic (kernels.wheel_odometry_residual); GTSAM's near a half turn
+        if wheel_odometry_residual(A.matrix(), B.matrix(), R_meas, t_meas, s, b, dt, jacobians is not None,
+                                   e_buf, H_buf):
+            e = e_buf.copy()
+            H = (H_buf[:, :6], H_buf[:, 6:12], H_buf[:, 12:13], H_buf[:, 13:14])
+        else:
+            e, H = _wheel_odometry_error(A, B, d, Rt_t, s, b, dt, jacobians is not None)
         if jacobians is not None:
             jacobians[0], jacobians[1] = H[0], H[1]
             for j, (_, i) in enumerate(extra, start=2):

@@ -138,3 +138,128 @@ def lane_border_residuals(T_world_vehicle: np.ndarray, points: np.ndarray, camer
                    float(costmap.cap), float(cap), float(sigma), float(k), float(weight), float(min_depth),
                    jacobian, r, J)
     return r, (J if jacobian else None)
+
+
+# --------------------------------------------------------------------------- wheel odometry
+
+
+@njit(cache=True, nogil=True)
+def _skew(w):
+    S = np.zeros((3, 3))
+    S[0, 1], S[0, 2], S[1, 2] = -w[2], w[1], -w[0]
+    S[1, 0], S[2, 0], S[2, 1] = w[2], -w[1], w[0]
+    return S
+
+
+@njit(cache=True, nogil=True)
+def _mm(A, B):
+    """A (n,k) · B (k,m) by loops (BLAS calls cost more than the arithmetic at these sizes)."""
+    n, k = A.shape
+    m = B.shape[1]
+    C = np.zeros((n, m))
+    for i in range(n):
+        for j in range(m):
+            acc = 0.0
+            for q in range(k):
+                acc += A[i, q] * B[q, j]
+            C[i, j] = acc
+    return C
+
+
+@njit(cache=True, nogil=True)
+def _mv(A, x):
+    """A (n,k) · x (k,) by loops."""
+    n, k = A.shape
+    y = np.zeros(n)
+    for i in range(n):
+        acc = 0.0
+        for q in range(k):
+            acc += A[i, q] * x[q]
+        y[i] = acc
+    return y
+
+
+@njit(cache=True, nogil=True)
+def _half_cot_coefficient(theta):
+    """(1 − (θ/2)·cot(θ/2)) / θ², which is also 1/θ² − (1 + cos θ) / (2θ sin θ): 1/12 at 0."""
+    if theta < 1e-2:
+        t2 = theta * theta
+        return 1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0
+    return (1.0 - 0.5 * theta / math.tan(0.5 * theta)) / (theta * theta)
+
+
+@njit(cache=True, nogil=True)
+def wheel_odometry_residual(T_prev, T_next, R_meas, t_meas, scale, yaw_bias, dt, jacobian, e_out, H_out):
+    """GTSAM's ``Log(M⁻¹ · T_prev⁻¹ · T_next)`` (6,) into ``e_out``, ``M = (R_meas·Rz(−b·dt),
+    s·t_meas)``, and (when ``jacobian``) the Jacobians w.r.t. T_prev, T_next (right
+    perturbations [ω, v]), s and b into ``H_out`` (6,14): columns 0–5, 6–11, 12, 13.
+    Returns False, touching nothing, when the residual rotation is within ~2.6° of π (the
+    caller then asks GTSAM)."""
+    a = -yaw_bias * dt
+    Rz = np.eye(3)
+    Rz[0, 0], Rz[0, 1], Rz[1, 0], Rz[1, 1] = math.cos(a), -math.sin(a), math.sin(a), math.cos(a)
+    R_M = _mm(R_meas, Rz)
+    t_M = scale * t_meas
+    R_p, R_n = T_prev[:3, :3], T_next[:3, :3]
+    R_D = _mm(R_p.T, R_n)
+    t_D = _mv(R_p.T, T_next[:3, 3] - T_prev[:3, 3])
+    R_E = _mm(R_M.T, R_D)
+    t_E = _mv(R_M.T, t_D - t_M)
+    tr = R_E[0, 0] + R_E[1, 1] + R_E[2, 2]
+    if tr + 1.0 < 1e-3:
+        return False
+    axis = np.array([R_E[2, 1] - R_E[1, 2], R_E[0, 2] - R_E[2, 0], R_E[1, 0] - R_E[0, 1]])
+    sin2 = math.sqrt(axis[0] ** 2 + axis[1] ** 2 + axis[2] ** 2)   # 2 sin θ
+    theta = math.atan2(0.5 * sin2, 0.5 * (tr - 1.0))
+    w = axis * (0.5 if theta < 1e-8 else theta / sin2)
+    W = _skew(w)
+    g = _half_cot_coefficient(theta)
+    Wt = _mv(W, t_E)
+    u = t_E - 0.5 * Wt + g * _mv(W, Wt)
+    e_out[:3] = w
+    e_out[3:] = u
+    if not jacobian:
+        return True
+    # GTSAM's Pose3::LogmapDerivative: [[Jw, 0], [−Jw Q Jw, Jw]]
+    Jw = np.eye(3) + 0.5 * W + g * _mm(W, W)
+    V = _skew(u)
+    WV, VW = _mm(W, V), _mm(V, W)
+    WVW = _mm(WV, W)
+    if theta < 2e-2:   # series of the coefficients below (the closed forms cancel badly)
+        t2 = theta * theta
+        ca = 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0
+        cb = -1.0 / 24.0 + t2 / 720.0 - t2 * t2 / 40320.0
+        cc = -1.0 / 120.0 + t2 / 5040.0 - t2 * t2 / 362880.0
+    else:
+        s_, c_ = math.sin(theta), math.cos(theta)
+        t3 = theta ** 3
+        ca = (theta - s_) / t3
+        cb = (1.0 - 0.5 * theta * theta - c_) / (t3 * theta)
+        cc = (theta - s_ - t3 / 6.0) / (t3 * theta * theta)
+    Q = (-0.5 * V + ca * (WV + VW - WVW) + cb * (_mm(W, WV) + _mm(VW, W) - 3.0 * WVW)
+         - 0.5 * (cb - 3.0 * cc) * (_mm(WVW, W) + _mm(W, WVW)))
+    J = np.zeros((6, 6))
+    J[:3, :3] = Jw
+    J[3:, 3:] = Jw
+    J[3:, :3] = -_mm(_mm(Jw, Q), Jw)
+    # H_prev = −J · Ad(D⁻¹); Ad(T) = [[R, 0], [[t]× R, R]]
+    Ri = R_D.T
+    ti = -_mv(Ri, t_D)
+    Ad = np.zeros((6, 6))
+    Ad[:3, :3] = Ri
+    Ad[3:, 3:] = Ri
+    Ad[3:, :3] = _mm(_skew(ti), Ri)
+    H_out[:, 0:6] = -_mm(J, Ad)
+    H_out[:, 6:12] = J
+    # the scalars through Ad(E⁻¹) (see factors.wheel_odometry_error)
+    Ri = R_E.T
+    ti = -_mv(Ri, t_E)
+    Ad[:3, :3] = Ri
+    Ad[3:, 3:] = Ri
+    Ad[3:, :3] = _mm(_skew(ti), Ri)
+    Ad[:3, 3:] = 0.0
+    A = _mm(J, Ad)
+    RMt = _mv(R_M.T, t_meas)
+    H_out[:, 12] = -_mv(A[:, 3:], RMt)
+    H_out[:, 13] = dt * A[:, 2]
+    return True
