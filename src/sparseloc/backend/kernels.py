@@ -1,15 +1,18 @@
-"""The lane-border factor's residuals and Jacobian in one compiled loop over its points.
+"""The pose graph's per-frame factors as compiled loops: the lane-border factor's residuals and
+Jacobian over its points, and the wheel-odometry factor's.
 
-The smoother re-linearises every lane-border factor of the window each frame (about ten per
-frame at window 10), and in numpy each evaluation is some hundred array operations on ~300
-points, whose per-call overhead dominates (~0.3 ms an evaluation). :func:`lane_residuals` does
-the same arithmetic point by point, compiled by numba: projection
+The smoother re-linearises every factor of the window each frame (about ten lane-border and ten
+odometry factors per frame at window 10); in numpy a lane-border evaluation is some hundred
+array operations on ~300 points whose per-call overhead dominates (~0.3 ms), and an odometry
+evaluation two dozen small GTSAM and numpy calls. :func:`lane_residuals` does the same
+arithmetic point by point, compiled by numba: projection
 (:meth:`~sparseloc.geometry.PinholeCamera.project`), Keys bicubic sampling of the padded cost
 grid (:func:`~sparseloc.costmap.bicubic.sample_bicubic` through
 :meth:`~sparseloc.costmap.CostMap.sample`, clamped at 0), the Cauchy whitening
 (:func:`~sparseloc.backend.factors.cauchy_whiten`) and the pull-back of the cost gradient to the
-pose (:meth:`~sparseloc.geometry.Projection.pullback`). Those numpy functions stay the
-reference: tests/test_backend_factors.py checks the two against each other and against finite
+pose (:meth:`~sparseloc.geometry.Projection.pullback`); :func:`wheel_odometry_residual` that of
+:func:`~sparseloc.backend.factors.wheel_odometry_error`. Those functions stay the reference:
+tests/test_backend_factors.py checks the pairs against each other and against finite
 differences. Compiled once per machine (numba's cache; a few seconds the first time).
 """
 
