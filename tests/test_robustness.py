@@ -89,10 +89,21 @@ def test_short_run_writes_the_table_and_finds_the_slip_onset(short_run):
 
     ts = read_lyft_sequence(out / "drives" / "wheel-slip").timestamps
     assert slip["oracle"]["D+"]["fault_onset_frame"] == int(np.flatnonzero(ts >= fault["t_start"])[0])
+    from sparseloc.evaluation import read_tum
+    from sparseloc.experiments.robustness import run_dir
+    from sparseloc.geometry import pose_error
+
     for row in rep["rows"]:
         for be in ("D+", "D"):
             r = row["oracle"][be]
             assert r["lane_kept"] == (r["max_lat"] < 1.0) and r["mae_lat"] <= r["max_lat"]
+            # recomputed from the trajectory files the run wrote
+            d = run_dir(out, row["condition"], "oracle", be)
+            _, est = read_tum(d / "trajectory.tum")
+            _, gt = read_tum(d / "groundtruth.tum")
+            err = pose_error(gt, est)
+            assert np.max(np.abs(err.lat)) == pytest.approx(r["max_lat"], abs=1e-5)
+            assert np.mean(np.abs(err.lon)) == pytest.approx(r["mae_lon"], abs=1e-5)
 
 
 def test_a_rerun_reuses_every_drive_and_run(short_run):

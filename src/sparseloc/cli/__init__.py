@@ -421,7 +421,9 @@ def robustness_cmd(out, seed, length_km, conditions, checkpoint, oracle_only) ->
       DIR/robustness.md    a table per perception source, the drive's command beside each row
       DIR/robustness.json  the same numbers
       DIR/robustness.png   max |lat| per condition
-      DIR/drives/<row>/    each condition's drive; DIR/runs/<row>/ its results
+      DIR/drives/<row>/    each condition's drive
+      DIR/runs/<row>/<network|oracle>-<dplus|d>/  trajectory.tum, groundtruth.tum, metrics.json,
+                           errors.png of each run
     A rerun reuses every drive and run whose inputs did not change (DIR/cache.json).
     """
     from pathlib import Path

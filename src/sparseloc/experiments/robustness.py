@@ -6,8 +6,9 @@ Every condition drives the same city and route (one seed), so each row differs f
 by its condition only. Per row and back end: MAE lat / lon / yaw, the largest |lat|, whether
 the lane was kept (max |lat| < :data:`LANE_KEPT_M`), and for a fault with an onset (a map fault
 the car comes upon, the wheel-slip burst) the frames until it recovered (:func:`recovery_frames`).
-Results go to ``OUT/robustness.json``, ``OUT/robustness.md`` and ``OUT/robustness.png``; each
-drive and each run is reused by a rerun while its inputs are unchanged (``OUT/cache.json``).
+Results go to ``OUT/robustness.json``, ``OUT/robustness.md`` and ``OUT/robustness.png``, each
+run's trajectory and metrics to ``OUT/runs/<row>/<source>-<dplus|d>/``; each drive and each run
+is reused by a rerun while its inputs are unchanged (``OUT/cache.json``).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from ..errors import InputError
 from ..geometry import pose_error
 from ..maps import MapIndex, read_map
 from ..perception import DEFAULT_CHECKPOINT
-from ..run import NetworkPerception, localize_sequence_multi, oracle_index
+from ..run import NetworkPerception, localize_sequence_multi, oracle_index, write_results
 from ..sim.conditions import LIGHT_FAULT_RANGE, ROBUSTNESS_CONDITIONS, parse_conditions
 from ..sim.oracle import OraclePerception
 from ..sim.pipeline import simulate_drive_dataset
@@ -119,9 +120,15 @@ def fault_onset(seq, manifest: dict, truth: MapIndex) -> int | None:
     return None
 
 
-def run_rows(drive: Path, source: str, checkpoint: Path, progress: bool) -> dict:
+def run_dir(out: Path, name: str, source: str, backend: str) -> Path:
+    """``OUT/runs/<row>/<source>-<dplus|d>/``: trajectory.tum, groundtruth.tum, metrics.json, errors.png."""
+    return out / "runs" / name / f"{source}-{'dplus' if backend == 'D+' else 'd'}"
+
+
+def run_rows(drive: Path, source: str, checkpoint: Path, progress: bool, write_to=None) -> dict:
     """Localize the drive with both back ends from one pass of ``source``'s perception; the
-    metrics of each (see the module docstring)."""
+    metrics of each (see the module docstring). ``write_to(backend) -> Path``: where each
+    back end's trajectory and metrics are written (:func:`~sparseloc.run.write_results`)."""
     seq = read_lyft_sequence(drive)
     hd, _ = read_map(seq.map_path, None, seq.map_origin)
     index = MapIndex(hd)
@@ -139,6 +146,8 @@ def run_rows(drive: Path, source: str, checkpoint: Path, progress: bool) -> dict
         out[name] = {"mae_lat": m["mae"]["lat"], "mae_lon": m["mae"]["lon"], "mae_yaw_deg": m["mae"]["yaw"],
                      "max_lat": m["max_lat"], "lane_kept": bool(m["max_lat"] < LANE_KEPT_M),
                      "fault_onset_frame": onset, "recovery_frames": rec, "frames": len(seq)}
+        if write_to is not None:
+            write_results(write_to(name), seq, r, {"condition": drive.name, "perception": source, "costmap": name})
     return out
 
 
@@ -171,7 +180,8 @@ def robustness(out: str | Path, config: RobustnessConfig = RobustnessConfig(), p
             path = out / "runs" / name / f"{source}.json"
 
             def compute(source=source, path=path):
-                result = run_rows(drive, source, ckpt, progress)
+                result = run_rows(drive, source, ckpt, progress,
+                                  lambda be, source=source: run_dir(out, name, source, be))
                 path.parent.mkdir(parents=True, exist_ok=True)
                 path.write_text(json.dumps(result, indent=2))
 
