@@ -132,7 +132,7 @@ def lane_border_residuals(T_world_vehicle: np.ndarray, points: np.ndarray, camer
 
     ``T_world_vehicle`` (4,4) float64; ``points`` (M,3) C-contiguous float64.
     """
-    R_cv, t_cv = camera._camera_from_vehicle
+    R_cv, t_cv = camera.camera_from_vehicle
     sx, sy = costmap.scale_xy
     m = len(points)
     r = np.empty(m)

@@ -74,7 +74,7 @@ class Projection:
         a[:, 0] = g[:, 0] * K[0, 0] * inv_z
         a[:, 1] = (g[:, 0] * K[0, 1] + g[:, 1] * K[1, 1]) * inv_z
         a[:, 2] = -(a[:, 0] * p_c[:, 0] + a[:, 1] * p_c[:, 1]) * inv_z
-        R_cv, t_cv = cam._camera_from_vehicle
+        R_cv, t_cv = cam.camera_from_vehicle
         b = a @ R_cv                                   # (N,3) d/d p_v
         p_v = (p_c - t_cv) @ R_cv
         out = np.empty((len(p_c), 6))
@@ -139,10 +139,12 @@ class PinholeCamera:
                 & (uv[:, 1] >= lo) & (uv[:, 1] <= self.height - 0.5 - margin))
 
     @cached_property
-    def _camera_from_vehicle(self) -> tuple[np.ndarray, np.ndarray]:
-        """(R_camera_vehicle (3,3), t_camera_vehicle (3,)) of the extrinsic's inverse."""
+    def camera_from_vehicle(self) -> tuple[np.ndarray, np.ndarray]:
+        """(R_camera_vehicle (3,3), t_camera_vehicle (3,)) of the extrinsic's inverse, read-only."""
         T_cv = inverse(self.T_vehicle_camera.matrix())
-        return T_cv[:3, :3].copy(), T_cv[:3, 3].copy()
+        R, t = T_cv[:3, :3].copy(), T_cv[:3, 3].copy()
+        R.flags.writeable = t.flags.writeable = False
+        return R, t
 
     def project_point(self, point_world: np.ndarray, T_world_vehicle, jacobian: bool = False
                       ) -> tuple[np.ndarray, float, np.ndarray | None]:
@@ -177,7 +179,7 @@ class PinholeCamera:
 
     @cached_property
     def _camera_from_vehicle_floats(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        R, t = self._camera_from_vehicle
+        R, t = self.camera_from_vehicle
         return tuple(R.ravel().tolist()), tuple(t.tolist())
 
     def project(self, points_world: np.ndarray, T_world_vehicle, *, margin: float = 0.0,
@@ -194,7 +196,7 @@ class PinholeCamera:
         """
         X = np.asarray(points_world, dtype=float).reshape(-1, 3)
         M = as_matrix(T_world_vehicle)
-        R_cv, t_cv = self._camera_from_vehicle
+        R_cv, t_cv = self.camera_from_vehicle
         R_cw = R_cv @ M[:3, :3].T                      # camera from world
         p_c = X @ R_cw.T + (t_cv - R_cw @ M[:3, 3])
         z = p_c[:, 2]
