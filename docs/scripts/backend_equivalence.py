@@ -15,6 +15,7 @@ change; exits 1 when any is above ``--tolerance``). Run the reference version by
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -73,17 +74,24 @@ class CachedPerception:
                                                            for f in DET_FIELDS}))
 
 
-def drive_mae(drive: Path, cache: Path, changes: dict) -> dict:
+def changed(obj, changes: dict):
+    """A frozen dataclass with ``changes`` applied; a dict value sets fields of a nested one."""
+    return dataclasses.replace(obj, **{k: changed(getattr(obj, k), v) if isinstance(v, dict) else v
+                                       for k, v in changes.items()})
+
+
+def drive_mae(drive: Path, cache: Path, changes: dict, seed: int = 0) -> dict:
     seq = read_lyft_sequence(drive)
     hd, _ = read_map(seq.map_path, None, seq.map_origin)
     index = MapIndex(hd)
-    configs = {"d+": LocalizerConfig.default(**changes), "d": LocalizerConfig.default(costmap="d", **changes)}
+    configs = {"d+": changed(LocalizerConfig.default(), changes),
+               "d": changed(LocalizerConfig.default(costmap="d"), changes)}
     out = {}
     for source in ("network", "oracle"):
         per = (CachedPerception(seq, cache / drive.name) if source == "network"
                else OraclePerception(seq, oracle_index(seq, index), seed=0))
         t = time.perf_counter()
-        res = localize_sequence_multi(seq, hd, per, configs, seed=0, index=index)
+        res = localize_sequence_multi(seq, hd, per, configs, seed=seed, index=index)
         dt = time.perf_counter() - t
         for name, r in res.items():
             m = r.metrics
@@ -100,10 +108,12 @@ def main() -> None:
     ap.add_argument("--compare", type=Path)
     ap.add_argument("--tolerance", type=float, default=0.02, help="largest relative MAE change (default 2 %%)")
     ap.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
-                    help="LocalizerConfig fields to change (VALUE as JSON), e.g. relinearize_threshold=0.01")
+                    help="LocalizerConfig fields to change (VALUE as JSON; an object sets fields of a nested "
+                         "config), e.g. relinearize_threshold=0.01 or 'costmap_config={\"ridge_width\": 16}'")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the initial-pose noise (default 0)")
     args = ap.parse_args()
     changes = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
-    res = {d.name: drive_mae(d, args.cache, changes) for d in args.drives}
+    res = {d.name: drive_mae(d, args.cache, changes, args.seed) for d in args.drives}
     args.out.write_text(json.dumps(res, indent=2))
     if args.compare is None:
         return
