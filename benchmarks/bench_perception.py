@@ -1,6 +1,6 @@
 """Perception network inference speed and memory: ``Perception.predict`` on 640x360 camera images.
 
-For the ``cpu`` preset (EfficientNet-B0, 512x288 input) and the ``paper`` preset (EfficientNet-B3,
+For the ``cpu`` preset (EfficientNet-Lite0, 640x360 input) and the ``paper`` preset (EfficientNet-B3,
 1280x720 input) prints ms/frame and frames/s at batch 1 and batch 4 over the whole ``predict``
 path (resize to the preset input, forward, outputs resized back to 640x360), the share spent in
 the network's forward, traffic-light boxes per frame, parameter counts and peak memory (RSS of
@@ -48,6 +48,8 @@ def parse_args() -> argparse.Namespace:
                     help="auto: CPU, then CUDA when available")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true", help="one JSON line: frames/s at 1 and 2 threads, peak RSS")
+    ap.add_argument("--eager", action="store_true",
+                    help="run the network as trained (no BatchNorm folding, no channels-last), for comparison")
     ap.add_argument("--child", help=argparse.SUPPRESS)   # --json: measure this preset in this process
     args = ap.parse_args()
     if args.quick:
@@ -103,7 +105,7 @@ def main() -> None:
               f"at most {cfg.roi.detections_per_img} boxes/frame")
         print(header)
         for device in devices:
-            net = Perception(model, device=device, batch_size=4)
+            net = Perception(model, device=device, batch_size=4, optimize=not args.eager)
             fwd = ForwardTimer(net.model, device)
             iters = args.iters if device == "cuda" or name == "cpu" else args.paper_iters
             modes = [("fp32", None)]
@@ -193,7 +195,7 @@ def json_report(args) -> None:
     out = {}
     for name in [p.strip() for p in args.presets.split(",") if p.strip()]:
         cmd = [sys.executable, __file__, "--child", name, "--iters", str(args.iters),
-               "--paper-iters", str(args.paper_iters), "--warmup", str(args.warmup), "--seed", str(args.seed)]
+               "--paper-iters", str(args.paper_iters), "--warmup", str(args.warmup), "--seed", str(args.seed)] + (["--eager"] if args.eager else [])
         run = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "2"})
         if run.returncode != 0:
             out[name] = {"error": run.stderr.strip().splitlines()[-1] if run.stderr.strip() else "failed"}
@@ -216,16 +218,17 @@ def child_report(args) -> None:
 
     name = args.child
     if name == "cpu":
-        net, weights = Perception.from_checkpoint(DEFAULT_CHECKPOINT, batch_size=1), "shipped"
+        net, weights = Perception.from_checkpoint(DEFAULT_CHECKPOINT, batch_size=1, optimize=not args.eager), "shipped"
     else:
         torch.manual_seed(args.seed)
-        net, weights = Perception(EvidentialMultiTaskNet(load_config(name)), batch_size=1), "random"
+        net, weights = (Perception(EvidentialMultiTaskNet(load_config(name)), batch_size=1, optimize=not args.eager),
+                        "random")
     rng = np.random.default_rng(args.seed)
     h, w = CAMERA_HW
     frame = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
     fwd = ForwardTimer(net.model, "cpu")
     iters = args.iters if name == "cpu" else args.paper_iters
-    res = {"weights": weights, "input": f"{net.cfg.input.width}x{net.cfg.input.height}",
+    res = {"weights": weights, "optimized": not args.eager, "input": f"{net.cfg.input.width}x{net.cfg.input.height}",
            "backbone": net.cfg.backbone.name}
     for n in (1, 2):
         torch.set_num_threads(n)

@@ -29,6 +29,7 @@ from .config import PerceptionConfig, config_from_dict
 from .data import resize_image, to_tensor
 from .model import EvidentialMultiTaskNet, semantic_maps
 from ..observation import Detections, PerceptionOutput
+from .optimize import for_inference
 from .recalibration import Recalibration
 from .checkpoint import CHECKPOINT_NAME, load_checkpoint_dict
 
@@ -45,11 +46,17 @@ class Perception:
         model: the network (put in eval mode, moved to ``device``).
         device: torch device.
         batch_size: images per forward pass in :meth:`predict`.
+        optimize: run a copy with BatchNorm folded into the convolutions and, on CPU, channels-last
+            memory (:func:`~sparseloc.perception.optimize.for_inference`: the same function, about
+            twice as fast on CPU); ``False`` runs ``model`` itself.
     """
 
-    def __init__(self, model: EvidentialMultiTaskNet, device: str | torch.device = "cpu", batch_size: int = 4):
+    def __init__(self, model: EvidentialMultiTaskNet, device: str | torch.device = "cpu", batch_size: int = 4,
+                 optimize: bool = True):
         self.device = torch.device(device)
-        self.model = model.to(self.device).eval()
+        self.model = for_inference(model, self.device) if optimize else model.to(self.device).eval()
+        self._memory_format = (torch.channels_last if optimize and self.device.type == "cpu"
+                               else torch.contiguous_format)
         self.cfg: PerceptionConfig = model.cfg
         self.input_hw = (self.cfg.input.height, self.cfg.input.width)
         self.batch_size = max(1, int(batch_size))
@@ -57,7 +64,8 @@ class Perception:
         self.epoch: int | None = None
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu", batch_size: int = 4) -> "Perception":
+    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu", batch_size: int = 4,
+                        optimize: bool = True) -> "Perception":
         """Load ``checkpoint.pt`` written by :func:`sparseloc.perception.train.train`.
 
         The backbone's initial weights named in the checkpoint's config are not read (the
@@ -72,11 +80,11 @@ class Perception:
             hint = (f"; did you mean {path / CHECKPOINT_NAME}?" if (path / CHECKPOINT_NAME).is_file()
                     else "")
             raise InputError(path, f"is a folder, not a checkpoint file{hint}")
-        return cls.from_state(load_checkpoint_dict(path, map_location="cpu"), path, device, batch_size)
+        return cls.from_state(load_checkpoint_dict(path, map_location="cpu"), path, device, batch_size, optimize)
 
     @classmethod
     def from_state(cls, state: dict, path: str | Path, device: str | torch.device = "cpu",
-                   batch_size: int = 4) -> "Perception":
+                   batch_size: int = 4, optimize: bool = True) -> "Perception":
         """The same from a checkpoint already read (``path`` names it in errors)."""
         try:
             cfg = config_from_dict(state["config"])
@@ -94,7 +102,7 @@ class Perception:
             model.recalibration = Recalibration.from_dict(state.get("recalibration"))
         except (TypeError, ValueError, AttributeError) as e:
             raise InputError(path, f"checkpoint holds an invalid recalibration: {e}") from None
-        p = cls(model, device, batch_size)
+        p = cls(model, device, batch_size, optimize)
         p.semantic_classes = list(state.get("semantic_classes", p.semantic_classes))
         try:
             p.epoch = int(state["epoch"])
@@ -204,7 +212,7 @@ class Perception:
         for start in range(0, len(frames), self.batch_size):
             chunk = frames[start:start + self.batch_size]
             sizes = [hw for _, hw in chunk]
-            batch = torch.stack([x for x, _ in chunk]).to(self.device)
+            batch = torch.stack([x for x, _ in chunk]).to(self.device).contiguous(memory_format=self._memory_format)
             results = self.model(batch)
             for res, (h, w) in zip(results, sizes):
                 outputs.append(self._to_output(res, h, w, H, W))
