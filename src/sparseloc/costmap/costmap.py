@@ -75,15 +75,15 @@ class CostMapConfig:
             so the simplest mode stays.
         lane_prob_min: D+ keeps only border pixels with P(direct) + P(alternative) >= this.
         ridge_width: D+ thresholds the ridges of u (white top-hat with a disc this wide, in
-            full-resolution px; see :func:`~sparseloc.costmap.borders.ridges`) rather than u.
-            Default 0 = Otsu on u itself, as the paper states it, kept by measurement: with the
-            shipped network (whose u is high over whole lanes it cannot tell apart) the ridges
-            are thin, clean lines, but single-frame success on 40 frames of the demo drive (80
-            trials per row) fell from 93/61/38 % (±0.5/0.75/1.0 m) to 82/51/34 % with 14 px
-            (lat error 0.19 → 0.15 m): the broad bands give a wider basin of attraction. In the
-            pose graph 18 px looked better on tuning drive 11 (D+ MAE lat 0.37 → 0.25 m), but on
-            the held-out drive D+ lost the lane with it (MAE lat 0.195 → 23.7 m; Table I
-            84 / 44 / 24 % against 92 / 48 / 22 %): thin ridges vanish where u is flat.
+            full-resolution px; see :func:`~sparseloc.costmap.borders.ridges`) rather than u;
+            0 = Otsu on u itself, as the paper states it. Default 48, chosen on the tuning drives
+            with the shipped network (docs/backend.md, "With the shipped (pretrained Lite0)
+            network"): its u is moderately high over whole lanes it cannot tell apart, Otsu on u
+            marks that plateau as border, and D+ drove a lane over on drive 12 in two of five
+            starts; the ridges keep the lane in all (D+ MAE lat drive 11 0.056–0.058 m against
+            0.067–0.070 at 0 and 0.077–0.081 for D) and single-image success stays at or above
+            D's (93.5 / 64 / 43 % against 92 / 59.5 / 38.5 % on drive 11). Discs of 16–64 px kept
+            the lane alike; 16–32 px were 1–6 points lower in single images.
         scale: build resolution as a fraction of the image's, in (0, 1]. Default 0.5: meets
             the 2 ms budget (full resolution takes 3.5–5 ms), costs within ~0.5 px.
         smooth_sigma: Gaussian blur of the final cost (0: none).
@@ -98,7 +98,7 @@ class CostMapConfig:
     cap: float = 20.0
     combine: str = "dist"
     lane_prob_min: float = 0.2
-    ridge_width: float = 0.0
+    ridge_width: float = 48.0
     scale: float = 0.5
     smooth_sigma: float = 1.0
     prob_weight: float = 0.05
