@@ -12,6 +12,8 @@ from sparseloc.backend.factors import ground_error, lane_border_error
 from sparseloc.backend.localizer import LocalizerConfig, localize_single_frame
 from sparseloc.backend.search import (
     SearchConfig,
+    ego_lane_cost,
+    ego_lanes,
     global_search,
     hypothesis_grid,
     hypothesis_poses,
@@ -162,3 +164,49 @@ def test_single_frame_command_refuses_bad_input(drive, args, message):
     r = CliRunner().invoke(main, ["single-frame", "--sequence", str(seq.root), "--oracle", *args])
     assert r.exit_code != 0 and message in r.output, r.output
     assert "Traceback" not in r.output
+
+
+def _ego_lane_cost_one_pose(index, T, camera, direct, ahead=(3.0, 25.0), min_points=3) -> float:
+    """The same cost for one pose by another route: its lanelet by a scan of every centre point,
+    the points put on the pose's road plane as world points, projected by PinholeCamera.project."""
+    points, dirs, half, _ = index.lane_centres
+    heading = T[:2, 0] / np.linalg.norm(T[:2, 0])
+    d = np.linalg.norm(points - T[:2, 3], axis=1)
+    ok = (dirs @ heading >= np.cos(np.radians(30.0))) & (d <= half + 0.5)
+    if not ok.any():
+        return 1.0
+    lane = index.lane_centre_ids[np.flatnonzero(ok)[np.argmin(d[ok])]]
+    P = points[index.lane_centre_ids == lane]
+    local = (np.c_[P - T[:2, 3], np.zeros(len(P))]) @ T[:3, :3]       # vehicle-frame x, y
+    X = (T @ np.c_[local[:, 0], local[:, 1], np.zeros(len(P)), np.ones(len(P))].T).T[:, :3]
+    proj = camera.project(X, T)
+    h, w = direct.shape
+    uv = np.round(proj.uv).astype(int)
+    seen = ((local[:, 0] >= ahead[0]) & (local[:, 0] <= ahead[1]) & (proj.depth > 0.1)
+            & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h))
+    if seen.sum() < min_points:
+        return 0.5
+    return float(np.mean(1.0 - direct[uv[seen, 1], uv[seen, 0]]))
+
+
+def test_ego_lane_cost_tells_the_own_lane_from_the_neighbours(drive):
+    """Oracle perception: the true pose's lane centre line lies on "direct" pixels; one lane over
+    (3.5 m either side) it does not, and a pose turned round stands in no lane of its heading.
+    The vectorised cost equals a one-pose computation through PinholeCamera.project."""
+    seq, _, index = drive
+    orc = OraclePerception(seq, index, seed=0)
+    offsets = matrices_from_xyz_ypr(np.array([[0, 0, 0], [0, 3.5, 0], [0, -3.5, 0], [0, 0, 0]], float),
+                                    np.array([[0, 0, 0], [0, 0, 0], [0, 0, 0], [np.pi, 0, 0]]))
+    ks = np.linspace(10, len(seq) - 10, 12).round().astype(int)
+    low = better = no_lane = 0
+    for k in ks:
+        per = orc(int(k), seq.images[k])
+        T = seq.T_world_vehicle[k] @ offsets
+        c = ego_lane_cost(index, T, seq.camera, per.probs[0])
+        ref = [_ego_lane_cost_one_pose(index, t, seq.camera, per.probs[0]) for t in T]
+        np.testing.assert_allclose(c, ref, atol=1e-6)     # P(direct) is float32
+        assert ego_lanes(index, T[:1])[0] >= 0
+        low += c[0] < 0.3
+        better += c[0] + 0.2 < min(c[1], c[2])
+        no_lane += c[3] == 1.0
+    assert low >= 8 and better >= 4 and no_lane >= 9, (low, better, no_lane)

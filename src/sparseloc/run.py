@@ -21,7 +21,8 @@ import numpy as np
 from tqdm import tqdm
 
 from .backend.localizer import BACKENDS, DEFAULT_PRIOR_SIGMA, Localizer, LocalizerConfig, localize_single_frame
-from .backend.search import FINE_SIGMA_PX, candidate_points, check_lane, global_search, objective
+from .backend.search import (FINE_SIGMA_PX, SearchConfig, candidate_points, check_lane, global_search, lane_term,
+                             objective)
 from .costmap import build_costmap
 from .datasets import read_lyft_sequence, sequence_odometry, step_sigmas
 from .datasets.sequence import Odometry, Sequence
@@ -44,12 +45,16 @@ class RecoveryConfig:
     ``init_frames``: frames the start's global search may use when one is not confident.
     The lane check (:func:`~sparseloc.backend.search.check_lane`) runs every ``check_every``
     frames with perception from frame ``check_from`` on; ``strikes`` disagreeing checks in a row
-    re-initialise the pose graph at the search's pose (``check_every = 0``: no checks)."""
+    re-initialise the pose graph at the search's pose (``check_every = 0``: no checks).
+    ``lane_weight``: the ego-lane term (:func:`~sparseloc.backend.search.lane_term`) in the
+    start's search and in the checks: lanes with the same borders look alike, the network's
+    direct / alternative classes do not (docs/backend.md, "Recovery")."""
 
     init_frames: int = 5
+    lane_weight: float = 1.0
     check_every: int = 5
     check_from: int = 10
-    strikes: int = 2
+    strikes: int = 3
     lat_sigma_m: float = 1.8
     min_shift_m: float = 2.0
     ratio: float = 3.0
@@ -302,7 +307,8 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
         if first is not None and search_start:
             start, confident = _searched_start(index, seq, cfg, first, T0, noise_sigma, odo, step_of,
                                                rec.init_frames,
-                                               lambda k: early.setdefault(k, perception(k, seq.images[k])))
+                                               lambda k: early.setdefault(k, perception(k, seq.images[k])),
+                                               rec.lane_weight)
             sigma = DEFAULT_PRIOR_SIGMA if confident else prior_sigma
             if check_overlap and name == next(iter(configs)):   # the drive must overlap the map from the found start
                 problem = map_overlap_problem(index, seq, start, odo, cfg)
@@ -365,7 +371,7 @@ def _lane_check(index: MapIndex, camera, loc: Localizer, est, p: PerceptionOutpu
         T_cand = est.pose @ np.linalg.inv(T_prev_window) @ T_prev_alt
     chk = check_lane(index, camera, p, est.pose, loc.config, lat_sigma_m=rec.lat_sigma_m,
                      min_shift_m=rec.min_shift_m, ratio=rec.ratio, ground=loc.config.ground_sigma is not None,
-                     T_candidate=T_cand)
+                     T_candidate=T_cand, lane_weight=rec.lane_weight)
     if not chk.disagrees:
         pending.clear()
         return est
@@ -382,7 +388,8 @@ def _lane_check(index: MapIndex, camera, loc: Localizer, est, p: PerceptionOutpu
 
 def _searched_start(index: MapIndex, seq: Sequence, cfg: LocalizerConfig, first: PerceptionOutput, T0: np.ndarray,
                     noise_sigma: np.ndarray, odo: Odometry, step_of: dict, frames: int,
-                    perceive: Callable[[int], PerceptionOutput | None]) -> tuple[np.ndarray, bool]:
+                    perceive: Callable[[int], PerceptionOutput | None],
+                    lane_weight: float = 0.0) -> tuple[np.ndarray, bool]:
     """The first frame's pose from the global search over up to ``frames`` images.
 
     Frame j's search starts at the prior carried forward by the odometry. The first confident
@@ -403,7 +410,8 @@ def _searched_start(index: MapIndex, seq: Sequence, cfg: LocalizerConfig, first:
         p = first if j == 0 else perceive(j)
         if p is None:
             continue
-        res = global_search(index, seq.camera, p, T0 @ T_0j, noise_sigma, cfg, ground=ground)
+        res = global_search(index, seq.camera, p, T0 @ T_0j, noise_sigma, cfg, SearchConfig(lane_weight=lane_weight),
+                            ground=ground)
         if not np.isfinite(res.cost):
             continue
         if res.confident:
@@ -418,8 +426,8 @@ def _searched_start(index: MapIndex, seq: Sequence, cfg: LocalizerConfig, first:
         fine = build_costmap(p, cfg.costmap, cfg.costmap_config)
         Tj = C @ T[None]
         pts = candidate_points(index, seq.camera, T0 @ T, cfg.border_range + 10.0)
-        total += np.nan_to_num(objective(pts, Tj, seq.camera, fine, T0 @ T, noise_sigma, cfg, FINE_SIGMA_PX),
-                               nan=np.inf, posinf=1e9)
+        total += np.nan_to_num(objective(pts, Tj, seq.camera, fine, T0 @ T, noise_sigma, cfg, FINE_SIGMA_PX)
+                               + lane_term(index, Tj, seq.camera, p, cfg, lane_weight), nan=np.inf, posinf=1e9)
     return candidates[int(np.argmin(total))], False
 
 

@@ -73,6 +73,7 @@ class SearchConfig:
     coarse_points: int = 600      # of them, for ranking the grid
     search_lon: bool = False      # longitudinal offsets too (one image rarely observes them)
     search_pitch: bool = False    # pitch offsets too, without ground (the LM stages find pitch well)
+    lane_weight: float = 0.0      # weight of ego_lane_cost (× the image's effective points) in the ranking
 
 
 @dataclass(frozen=True)
@@ -229,6 +230,79 @@ def visible_cost(points: np.ndarray, T_world_vehicle: np.ndarray, camera: Pinhol
         return np.where(n > 0, total / np.maximum(n, 1), np.nan), n
 
 
+def ego_lanes(index: MapIndex, T_world_vehicle: np.ndarray, max_offset: float = 0.5,
+              max_angle_deg: float = 30.0) -> np.ndarray:
+    """(H,) the road lanelet each pose stands in (its position in ``map.road_lanelets``; -1 for
+    none): the lanelet of the nearest centre-line point within its half width + ``max_offset`` m
+    that runs within ``max_angle_deg`` of the pose's heading (:attr:`MapIndex.lane_centres`)."""
+    T = np.asarray(T_world_vehicle, dtype=float).reshape(-1, 4, 4)
+    points, dirs, half, tree = index.lane_centres
+    if tree is None:
+        return np.full(len(T), -1, dtype=np.int64)
+    k = min(256, len(points))          # every centre point within reach (0.5 m apart: a few lanes' worth)
+    d, j = tree.query(T[:, :2, 3], k=k, distance_upper_bound=float(half.max()) + max_offset)
+    d, j = d.reshape(len(T), k), j.reshape(len(T), k)
+    found_pt = j < len(points)
+    j = np.where(found_pt, j, 0)
+    heading = T[:, :2, 0] / np.maximum(np.linalg.norm(T[:, :2, 0], axis=1, keepdims=True), 1e-12)
+    ok = found_pt & (np.einsum("hkc,hc->hk", dirs[j], heading) >= np.cos(np.radians(max_angle_deg))) & (
+        d <= half[j] + max_offset)
+    first = np.argmax(ok, axis=1)
+    found = ok[np.arange(len(T)), first]
+    return np.where(found, index.lane_centre_ids[j[np.arange(len(T)), first]], -1)
+
+
+def ego_lane_cost(index: MapIndex, T_world_vehicle: np.ndarray, camera: PinholeCamera, direct: np.ndarray,
+                  ahead: tuple[float, float] = (3.0, 25.0), min_points: int = 3) -> np.ndarray:
+    """(H,) how little the image calls each pose's own lane "direct drivable": the mean of
+    1 − P(direct) at the pixels of its lanelet's centre line (:func:`ego_lanes`) ``ahead`` m in
+    front of it, points on the pose's road plane (height 0 in its frame). A pose one lane over
+    puts that line on pixels the network calls alternative, where lane borders alike cannot
+    tell the lanes apart. 0.5 (undecided) where fewer than ``min_points`` points are in view; 1
+    where the pose stands in no lanelet heading its way (off the road, or against the traffic).
+
+    ``direct``: (h,w) P(direct) of the image (``PerceptionOutput.probs[0]``).
+    """
+    T = np.asarray(T_world_vehicle, dtype=float).reshape(-1, 4, 4)
+    lanes = ego_lanes(index, T)
+    out = np.where(lanes >= 0, 0.5, 1.0)
+    points, ids = index.lane_centres[0], index.lane_centre_ids
+    T_cv = inverse(camera.T_vehicle_camera.matrix())
+    K = camera.K
+    h, w = direct.shape
+    for lane in np.unique(lanes[lanes >= 0]):
+        sel = np.flatnonzero(lanes == lane)
+        P = points[ids == lane]                                            # (P,2) in driving order
+        Tw = T[sel]
+        rel = P[None] - Tw[:, None, :2, 3]                                 # (S,P,2)
+        pv = np.einsum("spc,scd->spd", np.concatenate([rel, np.zeros(rel.shape[:2] + (1,))], axis=2),
+                       Tw[:, :3, :3])                                      # world offsets in the vehicle frame
+        pv[..., 2] = 0.0                                                   # on the pose's road plane
+        x = pv[..., 0]
+        pc = pv @ T_cv[:3, :3].T + T_cv[:3, 3]
+        z = pc[..., 2]
+        safe = np.where(z > 0.1, z, 1.0)
+        u = K[0, 0] * pc[..., 0] / safe + K[0, 1] * pc[..., 1] / safe + K[0, 2]
+        v = K[1, 1] * pc[..., 1] / safe + K[1, 2]
+        ui, vi = np.round(u).astype(np.int64), np.round(v).astype(np.int64)
+        seen = (x >= ahead[0]) & (x <= ahead[1]) & (z > 0.1) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+        p = direct[np.clip(vi, 0, h - 1), np.clip(ui, 0, w - 1)]
+        n = seen.sum(axis=1)
+        mean = np.sum(np.where(seen, 1.0 - p, 0.0), axis=1) / np.maximum(n, 1)
+        out[sel] = np.where(n >= min_points, mean, 0.5)
+    return out
+
+
+def lane_term(index: MapIndex, T_world_vehicle: np.ndarray, camera: PinholeCamera, perception: PerceptionOutput,
+              config: LocalizerConfig, weight: float) -> np.ndarray:
+    """(H,) ``weight`` × the image's effective points × :func:`ego_lane_cost` (0 when ``weight`` is 0):
+    the ego-lane evidence on the scale of :func:`objective`'s border term."""
+    T = np.asarray(T_world_vehicle, dtype=float).reshape(-1, 4, 4)
+    if not weight:
+        return np.zeros(len(T))
+    return weight * config.single_frame_effective_points * ego_lane_cost(index, T, camera, perception.probs[0])
+
+
 def objective(points: np.ndarray, T_world_vehicle: np.ndarray, camera: PinholeCamera, cm, T_start,
               start_sigma: np.ndarray, config: LocalizerConfig, sigma: float, min_points: int = 5,
               prior_weight: float = 1.0) -> np.ndarray:
@@ -284,6 +358,7 @@ def global_search(index: MapIndex, camera: PinholeCamera, perception: Perception
                            dataclasses.replace(config.costmap_config, cap=search.coarse_cap))
     few = pts[subsample(len(pts), search.coarse_points)]
     scores = objective(few, poses, camera, coarse, T0, sigma6, config, search.coarse_sigma, prior_weight=prior_weight)
+    scores = scores + lane_term(index, poses, camera, perception, config, search.lane_weight)
     picked = _pick_distinct(np.argsort(scores, kind="stable"), poses, search.refine, search)
 
     refined = [T_local]
@@ -293,6 +368,7 @@ def global_search(index: MapIndex, camera: PinholeCamera, perception: Perception
         refined.append(T)
     fine = build_costmap(perception, config.costmap, config.costmap_config)
     costs = objective(pts, np.stack(refined), camera, fine, T0, sigma6, config, FINE_SIGMA_PX, prior_weight=prior_weight)
+    costs = costs + lane_term(index, np.stack(refined), camera, perception, config, search.lane_weight)
     order = np.argsort(costs, kind="stable")
     best = int(order[0])
     if not np.isfinite(costs[best]):       # no pose sees enough points: the local solution, not confident
@@ -319,7 +395,7 @@ class LaneCheck:
 def check_lane(index: MapIndex, camera: PinholeCamera, perception: PerceptionOutput, T_window,
                config: LocalizerConfig | None = None, lat_sigma_m: float = 1.8, yaw_sigma_deg: float = 1.0,
                min_shift_m: float = 1.0, ratio: float = 1.5, ground: bool = True,
-               prior_weight: float = 0.1, T_candidate=None) -> LaneCheck:
+               prior_weight: float = 0.1, T_candidate=None, lane_weight: float = 0.0) -> LaneCheck:
     """Does the image say the car is in another lane than the pose graph's ``T_window``?
 
     A :func:`global_search` around ``T_window`` over ±2.5·``lat_sigma_m`` laterally (wide enough
@@ -328,13 +404,14 @@ def check_lane(index: MapIndex, camera: PinholeCamera, perception: PerceptionOut
     ``prior_weight`` (the question is what the image says: at full weight a wide prior still
     outweighed an image that fitted the true lane 25 times better per point, 4 m away).
     ``T_candidate``: instead of searching, test that pose (e.g. an earlier check's, carried on by
-    the odometry) after the local solver's refinement — a confirmation of one hypothesis."""
+    the odometry) after the local solver's refinement — a confirmation of one hypothesis.
+    ``lane_weight``: :func:`lane_term` in the search and in the comparison (0: borders only)."""
     config = config or LocalizerConfig()
     T = as_matrix(T_window)
     sigma = np.array([np.radians(0.5), np.radians(0.5), np.radians(yaw_sigma_deg), 0.5, lat_sigma_m, 0.1])
     if T_candidate is None:
-        res = global_search(index, camera, perception, T, sigma, config, SearchConfig(refine=4), ground=ground,
-                            prior_weight=prior_weight)
+        res = global_search(index, camera, perception, T, sigma, config,
+                            SearchConfig(refine=4, lane_weight=lane_weight), ground=ground, prior_weight=prior_weight)
         if not np.isfinite(res.cost):
             return LaneCheck(False, T, 0.0, float("nan"))
         T_alt = res.T_world_vehicle
@@ -344,8 +421,9 @@ def check_lane(index: MapIndex, camera: PinholeCamera, perception: PerceptionOut
                                       ground=ground)[0]
     fine = build_costmap(perception, config.costmap, config.costmap_config)
     pts = candidate_points(index, camera, T, config.border_range + 2.5 * lat_sigma_m + 2.0, SearchConfig().max_points)
-    here, there = objective(pts, np.stack([T, T_alt]), camera, fine, T, sigma, config, FINE_SIGMA_PX,
-                            prior_weight=prior_weight)
+    both = np.stack([T, T_alt])
+    here, there = (objective(pts, both, camera, fine, T, sigma, config, FINE_SIGMA_PX, prior_weight=prior_weight)
+                   + lane_term(index, both, camera, perception, config, lane_weight))
     shift = float(pose_error(T, T_alt).lat)
     if not (np.isfinite(here) and np.isfinite(there)):     # too few points seen to compare
         return LaneCheck(False, T_alt, shift, float("nan"))
@@ -364,5 +442,5 @@ def _covariance(T: np.ndarray, pts: np.ndarray, camera: PinholeCamera, cm, confi
 
 
 __all__ = ["LaneCheck", "SearchConfig", "SearchResult", "check_lane", "global_search", "hypothesis_grid",
-           "hypothesis_poses", "objective",
+           "hypothesis_poses", "objective", "ego_lanes", "ego_lane_cost", "lane_term",
            "candidate_points", "project_many", "score_poses", "snap_to_plane", "visible_cost"]

@@ -19,7 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..backend.localizer import LocalizerConfig, localize_single_frame
-from ..backend.search import global_search
+from ..backend.search import SearchConfig, global_search
 from ..errors import InputError
 from ..geometry import matrices_from_xyz_ypr, pose_error
 
@@ -65,11 +65,12 @@ def prior_sigma_for(noise_m: float, noise_deg: float) -> np.ndarray:
 def single_frame_trials(frames, index, camera, config: LocalizerConfig, noise_m: float, noise_deg: float,
                         trials: int, seed: int = 0, progress: bool = False,
                         log: list | None = None, method: str = "local", ground: bool = False,
-                        seconds: list | None = None) -> TrialSummary:
+                        seconds: list | None = None, search: SearchConfig | None = None) -> TrialSummary:
     """Run ``trials`` relocalizations over ``frames`` (list of (T_gt (4,4), PerceptionOutput)),
     cycling through the frames; returns the Table I row. With ``log`` every trial is appended
     to it as a dict (frame, points, success, and the ground-truth, start and final poses); with
-    ``seconds`` the wall time of each trial. ``method``: one of :data:`METHODS`."""
+    ``seconds`` the wall time of each trial. ``method``: one of :data:`METHODS`; ``search``: the
+    global search's settings (``method="search"``)."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     D = perturbations(trials, noise_m, noise_deg, seed)
@@ -82,7 +83,7 @@ def single_frame_trials(frames, index, camera, config: LocalizerConfig, noise_m:
         T_start = T_gt @ D[i]
         t0 = time.perf_counter()
         if method == "search":
-            res = global_search(index, camera, per, T_start, prior, config, ground=ground)
+            res = global_search(index, camera, per, T_start, prior, config, search, ground=ground)
             T, n = res.T_world_vehicle, res.points
         else:
             T, _, n = localize_single_frame(index, camera, per, T_start, config, prior_sigma=prior, ground=ground)

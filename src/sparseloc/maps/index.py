@@ -98,9 +98,19 @@ class MapIndex:
     @cached_property
     def lane_centres(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, cKDTree | None]:
         """Centre lines of the road lanelets, built on first use: points (K,2), unit driving
-        directions (K,2), half widths (K,), and a KD-tree of the points (None when K = 0)."""
-        pts, dirs, half = [], [], []
-        for ll in self.map.road_lanelets:
+        directions (K,2), half widths (K,), and a KD-tree of the points (None when K = 0).
+        The points of one lanelet are consecutive, in driving order (:attr:`lane_centre_ids`)."""
+        return self._lane_centres[:4]
+
+    @property
+    def lane_centre_ids(self) -> np.ndarray:
+        """(K,) the lanelet (its position in ``map.road_lanelets``) of each :attr:`lane_centres` point."""
+        return self._lane_centres[4]
+
+    @cached_property
+    def _lane_centres(self):
+        pts, dirs, half, ids = [], [], [], []
+        for i, ll in enumerate(self.map.road_lanelets):
             left = self.map.lines[ll.left].points[::-1 if ll.left_inverted else 1, :2]
             right = self.map.lines[ll.right].points[::-1 if ll.right_inverted else 1, :2]
             if len(left) < 2 or len(right) < 2:
@@ -114,9 +124,11 @@ class MapIndex:
             pts.append(c[ok])
             dirs.append(d[ok] / norm[ok, None])
             half.append(0.5 * np.linalg.norm(a - b, axis=1)[ok])
+            ids.append(np.full(int(ok.sum()), i, dtype=np.int64))
         P = np.concatenate(pts) if pts else np.zeros((0, 2))
         return (P, np.concatenate(dirs) if dirs else np.zeros((0, 2)),
-                np.concatenate(half) if half else np.zeros(0), cKDTree(P) if len(P) else None)
+                np.concatenate(half) if half else np.zeros(0), cKDTree(P) if len(P) else None,
+                np.concatenate(ids) if ids else np.zeros(0, dtype=np.int64))
 
     def on_road(self, T_world_vehicle, max_offset: float = 1.0, max_angle_deg: float = 30.0) -> bool:
         """Whether the vehicle stands in a road lanelet and heads its way: some lanelet centre

@@ -1,0 +1,113 @@
+"""The recovery measurements of docs/backend.md ("Recovery"): a GNSS-grade start found again, and
+the lost-lane check's false alarms and repairs.
+
+Usage:
+  python docs/scripts/recovery_experiments.py start --drive DIR [--lane-weight 1] [--seeds 20] [--frames 15]
+      oracle perception; per seed of a 3 m / 10° start: the first pose's error after the
+      searched start (right: |lat| < 0.5 m and |yaw| < 2.5°), and how many of the seeds are right
+  python docs/scripts/recovery_experiments.py check --drive DIR [--lane-weight 1] [--strikes 3]
+      [--jump FRAME,DX,DY] [--cache DIR] [--init-sigma M DEG] [--seeds 1] [--no-check]
+      the whole drive with the lane check on: re-initialisations, MAE / max |lat|; the shipped
+      network's cached outputs with --cache (see backend_equivalence.py), else the oracle;
+      --init-sigma also starts from a perturbed fix (search_start) and prints from when on the
+      lateral error stays < 0.3 m, and the MAE lat after 10 s beside a start from the truth
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).parent))
+
+import numpy as np  # noqa: E402
+
+from sparseloc.backend.localizer import LocalizerConfig  # noqa: E402
+from sparseloc.datasets import read_lyft_sequence  # noqa: E402
+from sparseloc.errors import InputError  # noqa: E402
+from sparseloc.geometry import pose_error  # noqa: E402
+from sparseloc.maps import MapIndex, read_map  # noqa: E402
+from sparseloc.run import RecoveryConfig, gnss_noise, localize_sequence  # noqa: E402
+from sparseloc.sim.oracle import OraclePerception  # noqa: E402
+
+
+def head(seq, n: int):
+    """The first ``n`` frames of a sequence (its odometry steps among them)."""
+    odo = seq.odometry
+    keep = odo.t_to <= seq.timestamps[n - 1] + 1e-9
+    odo = dataclasses.replace(odo, t_from=odo.t_from[keep], t_to=odo.t_to[keep], deltas=odo.deltas[keep])
+    return dataclasses.replace(seq, timestamps=seq.timestamps[:n], images=seq.images[:n],
+                               T_world_vehicle=seq.T_world_vehicle[:n], scene=seq.scene[:n], odometry=odo)
+
+
+def start(args, seq, hd, index) -> None:
+    seq = head(seq, args.frames)
+    right = 0
+    for seed in range(args.seeds):
+        rec = RecoveryConfig(check_every=0, lane_weight=args.lane_weight)
+        try:
+            run = localize_sequence(seq, hd, OraclePerception(seq, index, seed=seed), LocalizerConfig(), seed=seed,
+                                    progress=False, init_noise=gnss_noise(3.0, 10.0), search_start=True, recovery=rec)
+        except InputError as e:          # the start found lies off the map
+            print(f"seed {seed}: {e}")
+            continue
+        e = pose_error(seq.T_world_vehicle[:1], run.poses[:1])
+        lat, yaw = float(np.ravel(e.lat)[0]), float(np.degrees(np.ravel(e.yaw)[0]))
+        ok = abs(lat) < 0.5 and abs(yaw) < 2.5
+        right += ok
+        print(f"seed {seed}: lat {lat:+.2f} m, yaw {yaw:+.2f}°, {'right' if ok else 'wrong'}", flush=True)
+    print(f"lane weight {args.lane_weight:g}: right in {right} of {args.seeds}")
+
+
+def check(args, seq, hd, index) -> None:
+    if args.cache:
+        from backend_equivalence import CachedPerception
+        per = CachedPerception(seq, args.cache / args.drive.name)
+    rec = RecoveryConfig(lane_weight=args.lane_weight, strikes=args.strikes,
+                         check_every=0 if args.no_check else RecoveryConfig.check_every)
+    jump = None if args.jump is None else (int(args.jump[0]), args.jump[1], args.jump[2])
+    t = seq.timestamps - seq.timestamps[0]
+    for seed in range(args.seeds):
+        p = per if args.cache else OraclePerception(seq, index, seed=seed)
+        run = localize_sequence(seq, hd, p, LocalizerConfig(), seed=seed, progress=False, recovery=rec, jump=jump,
+                                init_noise=None if args.init_sigma is None else gnss_noise(*args.init_sigma),
+                                search_start=args.init_sigma is not None)
+        lat = np.abs(pose_error(seq.T_world_vehicle, run.poses).lat)
+        reinit = ", ".join(f"frame {r['frame']} ({r['reason']})" for r in run.reinitialisations) or "none"
+        line = f"seed {seed}: MAE lat {lat.mean():.3f} m, max {lat.max():.2f} m; re-initialisations: {reinit}"
+        if args.init_sigma is not None:
+            ref = localize_sequence(seq, hd, p, LocalizerConfig(), seed=seed, progress=False, recovery=rec)
+            lat_ref = np.abs(pose_error(seq.T_world_vehicle, ref.poses).lat)
+            rest = t >= 10.0
+            good = next((i for i in range(len(lat)) if np.all(lat[i:] < 0.3) or np.all(lat[i:i + 50] < 0.3)), None)
+            line += (f"; |lat| < 0.3 m from t = {'never' if good is None else f'{t[good]:.1f} s'}, MAE lat after"
+                     f" 10 s {lat[rest].mean():.3f} m (from the truth {lat_ref[rest].mean():.3f} m)")
+        print(line, flush=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("what", choices=("start", "check"))
+    ap.add_argument("--drive", required=True, type=Path)
+    ap.add_argument("--lane-weight", type=float, default=1.0)
+    ap.add_argument("--seeds", type=int, default=None)
+    ap.add_argument("--frames", type=int, default=15, help="start: frames of the drive used")
+    ap.add_argument("--strikes", type=int, default=3)
+    ap.add_argument("--jump", type=lambda s: [float(v) for v in s.split(",")], default=None)
+    ap.add_argument("--cache", type=Path, default=None)
+    ap.add_argument("--init-sigma", nargs=2, type=float, default=None)
+    ap.add_argument("--no-check", action="store_true", help="check: no lane checks (the start's search only)")
+    args = ap.parse_args()
+    args.seeds = args.seeds or (20 if args.what == "start" else 1)
+    seq = read_lyft_sequence(args.drive)
+    hd, _ = read_map(seq.map_path, None, seq.map_origin)
+    index = MapIndex(hd)
+    (start if args.what == "start" else check)(args, seq, hd, index)
+
+
+if __name__ == "__main__":
+    main()
