@@ -234,8 +234,9 @@ def perception_source(oracle: bool, checkpoint: str | None) -> str:
               help="Start from a GNSS-grade fix: the first pose perturbed by M m (lon, lat) and DEG deg "
                    "(yaw) standard deviations, found again by the global search.")
 @click.option("--lane-check", is_flag=True,
-              help="Check for a lost lane (every 5 frames a wide single-image search; two agreeing "
-                   "disagreements in a row re-initialise the pose graph). Experimental: docs/backend.md.")
+              help="Check for a lost lane (every 5 frames a wide single-image search on the lane borders "
+                   "and the network's own-lane class; three agreeing disagreements in a row re-initialise "
+                   "the pose graph). Experimental: docs/backend.md.")
 @click.option("--inject-jump", nargs=3, type=(int, float, float), default=None, metavar="FRAME DX DY",
               help="Test of the recovery: the odometry step ending at FRAME moves DX m forward and DY m "
                    "left more than measured.")
