@@ -42,7 +42,7 @@ def test_the_default_back_end_is_unchanged():
         10.0, 80.0, 13.8, True, False)
     assert d.ground_sigma == (np.radians(0.6), np.radians(0.6), 0.05)
     assert d.costmap_config == CostMapConfig() and d.costmap_config.combine == "dist"
-    assert d.costmap_config.ridge_width == 48.0
+    assert d.costmap_config.ridge_width == 0.0
     assert d.matcher == MatcherConfig()
     assert d.additions() == tuple(ADDITIONS)
     assert BACKENDS == ("default", "paper")
@@ -59,7 +59,6 @@ def test_the_paper_configuration_turns_off_exactly_the_additions():
         "effective_points",                        # every border point a full term (§5's sum)
         "lane_cauchy_k", "light_cauchy_k",         # rho(x) = log(1 + x): the Cauchy at 1 sigma
         "costmap_config.combine",                  # distance transform and probability weighting (§3)
-        "costmap_config.ridge_width",              # Otsu on u itself (§3.2)
     }
     assert p.ground_sigma is None and p.estimate_scale is False and not p.estimate_yaw_bias
     assert p.occlusion_px == 0.0 and p.light_gate_chi2 is None and p.effective_points is None

@@ -56,7 +56,7 @@ def test_ablation_goes_from_the_paper_to_the_default_one_addition_at_a_time(run)
         default = [r for r in cum if r["default"]]
         assert len(default) == 1 and default[0] is cum[-1]
         # the default row is Table II's run: the same numbers (for D from a run whose D+-only
-        # combination and ridges differ, which D must ignore); equal to ~1e-9 relative, the
+        # combination differs, which D must ignore); equal to ~1e-9 relative, the
         # differences a drive's worth of floating-point reassociation leaves, far below what
         # any other configuration changes
         assert default[0]["mae"] == pytest.approx(rep["table2"][cm]["mae"], rel=1e-6, abs=1e-12), cm

@@ -176,9 +176,6 @@ ADDITIONS: dict[str, dict] = {
                       "light_cauchy_k": 1.0},          # rho(x) = log(1 + x) is 1 sigma
     "distance-only-costmap": {"costmap_config": {"combine": "dist_plus_prob"}},
                                                        # D+ without the probability weighting
-    "uncertainty-ridges": {"costmap_config": {"ridge_width": 0.0}},
-                                                       # D+ borders from the ridges of u, not
-                                                       # Otsu on u itself (the paper)
 }
 
 

@@ -75,15 +75,13 @@ class CostMapConfig:
             so the simplest mode stays.
         lane_prob_min: D+ keeps only border pixels with P(direct) + P(alternative) >= this.
         ridge_width: D+ thresholds the ridges of u (white top-hat with a disc this wide, in
-            full-resolution px; see :func:`~sparseloc.costmap.borders.ridges`) rather than u;
-            0 = Otsu on u itself, as the paper states it. Default 48, chosen on the tuning drives
-            with the shipped network (docs/backend.md, "With the shipped (pretrained Lite0)
-            network"): its u is moderately high over whole lanes it cannot tell apart, Otsu on u
-            marks that plateau as border, and D+ drove a lane over on drive 12 in two of five
-            starts; the ridges keep the lane in all (D+ MAE lat drive 11 0.056–0.058 m against
-            0.067–0.070 at 0 and 0.077–0.081 for D) and single-image success stays at or above
-            D's (93.5 / 64 / 43 % against 92 / 59.5 / 38.5 % on drive 11). Discs of 16–64 px kept
-            the lane alike; 16–32 px were 1–6 points lower in single images.
+            full-resolution px; see :func:`~sparseloc.costmap.borders.ridges`) rather than u.
+            Default 0 = Otsu on u itself, as the paper states it. With the shipped network Otsu
+            on u marks whole alternative lanes as border and 48 px kept the lane on both tuning
+            drives where 0 lost it in two of five starts, but on the held-out drive D+ with 48 px
+            left the lane at frame 33 (MAE lat 16.8 m against 0.042 m with 0; docs/backend.md,
+            "With the shipped (pretrained Lite0) network"), as 18 px did with the former network
+            (MAE lat 23.7 m): where u is flat the ridges vanish. So the default stays 0.
         scale: build resolution as a fraction of the image's, in (0, 1]. Default 0.5: meets
             the 2 ms budget (full resolution takes 3.5–5 ms), costs within ~0.5 px.
         smooth_sigma: Gaussian blur of the final cost (0: none).
@@ -98,7 +96,7 @@ class CostMapConfig:
     cap: float = 20.0
     combine: str = "dist"
     lane_prob_min: float = 0.2
-    ridge_width: float = 48.0
+    ridge_width: float = 0.0
     scale: float = 0.5
     smooth_sigma: float = 1.0
     prob_weight: float = 0.05
