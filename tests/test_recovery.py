@@ -84,7 +84,7 @@ def _head(seq, n: int):
 
 def test_a_gnss_grade_start_is_found_by_the_search(drive):
     """3 m / 10° start noise, seeds the images decide (of 20 seeds the search over the first five
-    frames was right in 5, the local solver's alignment in 1): the searched start stays within
+    frames was right in 15 with the ego-lane term, 6 on the borders alone): the searched start stays within
     0.3 m laterally over the first 12 s; the local solver's alignment of the same start does not."""
     seq, hd, index = drive
     seq = _head(seq, 60)
@@ -100,3 +100,19 @@ def test_a_gnss_grade_start_is_found_by_the_search(drive):
             res[search] = np.abs(pose_error(seq.T_world_vehicle, run.poses).lat)
         assert np.all(res[True] < 0.3), res[True][:10]
         assert res[False][0] > 1.0, res[False][:10]
+
+
+@pytest.mark.parametrize("seed", [5, 9])
+def test_the_ego_lane_term_picks_the_start_the_borders_cannot(drive, seed):
+    """Seeds where the searched start on the lane borders alone lands a lane over (3.2 m, the yaw
+    right: the two lanes' borders look alike) and the ego-lane term (P(direct) on the pose's own
+    lane) finds the true one."""
+    seq, hd, index = drive
+    seq = _head(seq, 15)
+    lat = {}
+    for w in (0.0, 1.0):
+        run = localize_sequence(seq, hd, OraclePerception(seq, index, seed=seed), LocalizerConfig(), seed=seed,
+                                progress=False, init_noise=gnss_noise(3.0, 10.0), search_start=True,
+                                recovery=RecoveryConfig(check_every=0, lane_weight=w))
+        lat[w] = float(np.ravel(pose_error(seq.T_world_vehicle[:1], run.poses[:1]).lat)[0])
+    assert abs(lat[0.0]) > 2.5 and abs(lat[1.0]) < 0.5, lat

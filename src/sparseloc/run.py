@@ -395,7 +395,8 @@ def _searched_start(index: MapIndex, seq: Sequence, cfg: LocalizerConfig, first:
     Frame j's search starts at the prior carried forward by the odometry. The first confident
     one is kept; else every frame's result, carried back to the first frame, is scored on all
     the frames searched (the sum of their :func:`~sparseloc.backend.search.objective`) and the
-    least kept: one image may fit a neighbouring lane, a few seldom all do. Returns (pose,
+    least kept: one image may fit a neighbouring lane, a few seldom all do. ``lane_weight``: the
+    ego-lane term in the search and the comparison (:class:`RecoveryConfig`). Returns (pose,
     confident)."""
     ground = cfg.ground_sigma is not None
     T_0j = np.eye(4)         # first frame → frame j, by the odometry
