@@ -15,6 +15,11 @@ on the map points *it* sees (mean robust cost times the points one image counts 
 start prior. Scoring every pose on one common set — the points the start sees — favours poses
 that look where the start looks: at a start 7° off in yaw it preferred yaws farther off still.
 
+Lane borders alike cannot tell two lanes apart; the network's classes can (direct drivable is
+the car's own lane). :func:`ego_lane_cost` scores a pose by how little the image calls its own
+lanelet's centre line direct, and ``SearchConfig.lane_weight`` adds it to the ranking (the
+start's search and the lane check of ``sparseloc.run`` use it; single images gain nothing from it).
+
 With ``ground`` every hypothesis is put on the map's road plane (height above it 0, body axis
 along its normal, heading kept), which fixes height, pitch and roll from the map.
 
