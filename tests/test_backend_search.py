@@ -13,7 +13,6 @@ from sparseloc.backend.localizer import LocalizerConfig, localize_single_frame
 from sparseloc.backend.search import (
     SearchConfig,
     ego_lane_cost,
-    ego_lanes,
     global_search,
     hypothesis_grid,
     hypothesis_poses,
@@ -205,7 +204,7 @@ def test_ego_lane_cost_tells_the_own_lane_from_the_neighbours(drive):
         c = ego_lane_cost(index, T, seq.camera, per.probs[0])
         ref = [_ego_lane_cost_one_pose(index, t, seq.camera, per.probs[0]) for t in T]
         np.testing.assert_allclose(c, ref, atol=1e-6)     # P(direct) is float32
-        assert ego_lanes(index, T[:1])[0] >= 0
+        assert index.lanelets_at(T[:1])[0] >= 0
         low += c[0] < 0.3
         better += c[0] + 0.2 < min(c[1], c[2])
         no_lane += c[3] == 1.0

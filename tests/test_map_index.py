@@ -90,3 +90,25 @@ def test_ground_plane_recovers_a_tilted_road_and_refuses_a_single_line():
     single = road(0.0)
     assert single.ground_plane(np.array([0.0, 0.0]), radius=10.0) is None     # cross slope open
     assert index.ground_plane(np.array([500.0, 0.0]), radius=10.0) is None    # nothing near
+
+
+def test_lanelets_at_agrees_with_on_road_and_a_scan_of_every_lanelet(fixture_map):
+    """Random poses near the fixture map's roads: a lanelet is found exactly where on_road says the
+    pose is on a road heading its way, and it is the lanelet a scan of every centre point picks."""
+    index = MapIndex(fixture_map)
+    points, dirs, half, _ = index.lane_centres
+    rng = np.random.default_rng(0)
+    base = points[rng.integers(0, len(points), 400)]
+    yaw = np.arctan2(dirs[rng.integers(0, len(points), 400), 1], dirs[rng.integers(0, len(points), 400), 0])
+    yaw = yaw + rng.choice([0.0, np.pi], 400) + rng.normal(0, 0.3, 400)
+    xy = base + rng.normal(0, 2.0, (400, 2))
+    T = np.tile(np.eye(4), (400, 1, 1))
+    T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = np.cos(yaw), -np.sin(yaw), np.sin(yaw), np.cos(yaw)
+    T[:, :2, 3] = xy
+    got = index.lanelets_at(T)
+    for t, lane in zip(T, got):
+        assert (lane >= 0) == index.on_road(t, max_offset=0.5)
+        d = np.linalg.norm(points - t[:2, 3], axis=1)
+        ok = (dirs @ t[:2, 0] >= np.cos(np.radians(30.0))) & (d <= half + 0.5)
+        assert lane == (index.lane_centre_ids[np.flatnonzero(ok)[np.argmin(d[ok])]] if ok.any() else -1)
+    assert 50 < (got >= 0).sum() < 350                      # both outcomes occur

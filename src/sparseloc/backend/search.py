@@ -235,32 +235,10 @@ def visible_cost(points: np.ndarray, T_world_vehicle: np.ndarray, camera: Pinhol
         return np.where(n > 0, total / np.maximum(n, 1), np.nan), n
 
 
-def ego_lanes(index: MapIndex, T_world_vehicle: np.ndarray, max_offset: float = 0.5,
-              max_angle_deg: float = 30.0) -> np.ndarray:
-    """(H,) the road lanelet each pose stands in (its position in ``map.road_lanelets``; -1 for
-    none): the lanelet of the nearest centre-line point within its half width + ``max_offset`` m
-    that runs within ``max_angle_deg`` of the pose's heading (:attr:`MapIndex.lane_centres`)."""
-    T = np.asarray(T_world_vehicle, dtype=float).reshape(-1, 4, 4)
-    points, dirs, half, tree = index.lane_centres
-    if tree is None:
-        return np.full(len(T), -1, dtype=np.int64)
-    k = min(256, len(points))          # every centre point within reach (0.5 m apart: a few lanes' worth)
-    d, j = tree.query(T[:, :2, 3], k=k, distance_upper_bound=float(half.max()) + max_offset)
-    d, j = d.reshape(len(T), k), j.reshape(len(T), k)
-    found_pt = j < len(points)
-    j = np.where(found_pt, j, 0)
-    heading = T[:, :2, 0] / np.maximum(np.linalg.norm(T[:, :2, 0], axis=1, keepdims=True), 1e-12)
-    ok = found_pt & (np.einsum("hkc,hc->hk", dirs[j], heading) >= np.cos(np.radians(max_angle_deg))) & (
-        d <= half[j] + max_offset)
-    first = np.argmax(ok, axis=1)
-    found = ok[np.arange(len(T)), first]
-    return np.where(found, index.lane_centre_ids[j[np.arange(len(T)), first]], -1)
-
-
 def ego_lane_cost(index: MapIndex, T_world_vehicle: np.ndarray, camera: PinholeCamera, direct: np.ndarray,
                   ahead: tuple[float, float] = (3.0, 25.0), min_points: int = 3) -> np.ndarray:
     """(H,) how little the image calls each pose's own lane "direct drivable": the mean of
-    1 − P(direct) at the pixels of its lanelet's centre line (:func:`ego_lanes`) ``ahead`` m in
+    1 − P(direct) at the pixels of its lanelet's centre line (:meth:`MapIndex.lanelets_at`) ``ahead`` m in
     front of it, points on the pose's road plane (height 0 in its frame). A pose one lane over
     puts that line on pixels the network calls alternative, where lane borders alike cannot
     tell the lanes apart. 0.5 (undecided) where fewer than ``min_points`` points are in view; 1
@@ -269,7 +247,7 @@ def ego_lane_cost(index: MapIndex, T_world_vehicle: np.ndarray, camera: PinholeC
     ``direct``: (h,w) P(direct) of the image (``PerceptionOutput.probs[0]``).
     """
     T = np.asarray(T_world_vehicle, dtype=float).reshape(-1, 4, 4)
-    lanes = ego_lanes(index, T)
+    lanes = index.lanelets_at(T)
     out = np.where(lanes >= 0, 0.5, 1.0)
     points, ids = index.lane_centres[0], index.lane_centre_ids
     T_cv = inverse(camera.T_vehicle_camera.matrix())
@@ -447,5 +425,5 @@ def _covariance(T: np.ndarray, pts: np.ndarray, camera: PinholeCamera, cm, confi
 
 
 __all__ = ["LaneCheck", "SearchConfig", "SearchResult", "check_lane", "global_search", "hypothesis_grid",
-           "hypothesis_poses", "objective", "ego_lanes", "ego_lane_cost", "lane_term",
+           "hypothesis_poses", "objective", "ego_lane_cost", "lane_term",
            "candidate_points", "project_many", "score_poses", "snap_to_plane", "visible_cost"]

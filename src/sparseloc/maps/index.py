@@ -146,6 +146,28 @@ class MapIndex:
         aligned = dirs[idx] @ heading >= np.cos(np.radians(max_angle_deg))
         return bool(np.any(aligned & (dist <= half[idx] + max_offset)))
 
+    def lanelets_at(self, T_world_vehicle: np.ndarray, max_offset: float = 0.5,
+                    max_angle_deg: float = 30.0) -> np.ndarray:
+        """(H,) the road lanelet each of (H,4,4) vehicle poses stands in (its position in
+        ``map.road_lanelets``; -1 for none): the lanelet of the nearest centre-line point within its
+        half width + ``max_offset`` m (horizontally) that runs within ``max_angle_deg`` of the pose's
+        heading — the test of :meth:`on_road`, vectorised, among the 256 centre points nearest each pose."""
+        T = np.asarray(T_world_vehicle, dtype=float).reshape(-1, 4, 4)
+        points, dirs, half, tree = self.lane_centres
+        if tree is None:
+            return np.full(len(T), -1, dtype=np.int64)
+        k = min(256, len(points))          # 0.5 m apart: every point within reach of a few lanes
+        d, j = tree.query(T[:, :2, 3], k=k, distance_upper_bound=float(half.max()) + max_offset)
+        d, j = d.reshape(len(T), k), j.reshape(len(T), k)
+        found_pt = j < len(points)
+        j = np.where(found_pt, j, 0)
+        heading = T[:, :2, 0] / np.maximum(np.linalg.norm(T[:, :2, 0], axis=1, keepdims=True), 1e-12)
+        ok = found_pt & (np.einsum("hkc,hc->hk", dirs[j], heading) >= np.cos(np.radians(max_angle_deg))) & (
+            d <= half[j] + max_offset)
+        first = np.argmax(ok, axis=1)
+        rows = np.arange(len(T))
+        return np.where(ok[rows, first], self.lane_centre_ids[j[rows, first]], -1)
+
     def near(self, xy: np.ndarray, radius: float) -> np.ndarray:
         """Indices (K,) of border points within ``radius`` (horizontal) of ``xy`` (2,)."""
         if self._tree is None:
