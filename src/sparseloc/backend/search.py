@@ -164,10 +164,14 @@ def project_many(points: np.ndarray, T_world_vehicle: np.ndarray, camera: Pinhol
     T_cw = inverse(camera.T_vehicle_camera.matrix())[None] @ np.linalg.inv(T)   # (H,4,4) camera ← world
     X = np.asarray(points, dtype=float).reshape(-1, 3)
     p = np.matmul(X[None], T_cw[:, :3, :3].transpose(0, 2, 1)) + T_cw[:, None, :3, 3]   # (H,P,3)
-    z = p[..., 2]
+    return _pixels(p, camera.K)
+
+
+def _pixels(p_camera: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (...,2) and depths (...) of camera-frame points (...,3) through the intrinsics K."""
+    z = p_camera[..., 2]
     safe = np.where(z > 1e-9, z, 1.0)
-    xn, yn = p[..., 0] / safe, p[..., 1] / safe
-    K = camera.K
+    xn, yn = p_camera[..., 0] / safe, p_camera[..., 1] / safe
     uv = np.stack([K[0, 0] * xn + K[0, 1] * yn + K[0, 2], K[1, 1] * yn + K[1, 2]], axis=-1)
     return uv, z
 
@@ -250,8 +254,7 @@ def ego_lane_cost(index: MapIndex, T_world_vehicle: np.ndarray, camera: PinholeC
     lanes = index.lanelets_at(T)
     out = np.where(lanes >= 0, 0.5, 1.0)
     points, ids = index.lane_centres[0], index.lane_centre_ids
-    T_cv = inverse(camera.T_vehicle_camera.matrix())
-    K = camera.K
+    R_cv, t_cv = camera.camera_from_vehicle
     h, w = direct.shape
     for lane in np.unique(lanes[lanes >= 0]):
         sel = np.flatnonzero(lanes == lane)
@@ -262,12 +265,8 @@ def ego_lane_cost(index: MapIndex, T_world_vehicle: np.ndarray, camera: PinholeC
                        Tw[:, :3, :3])                                      # world offsets in the vehicle frame
         pv[..., 2] = 0.0                                                   # on the pose's road plane
         x = pv[..., 0]
-        pc = pv @ T_cv[:3, :3].T + T_cv[:3, 3]
-        z = pc[..., 2]
-        safe = np.where(z > 0.1, z, 1.0)
-        u = K[0, 0] * pc[..., 0] / safe + K[0, 1] * pc[..., 1] / safe + K[0, 2]
-        v = K[1, 1] * pc[..., 1] / safe + K[1, 2]
-        ui, vi = np.round(u).astype(np.int64), np.round(v).astype(np.int64)
+        uv, z = _pixels(pv @ R_cv.T + t_cv, camera.K)
+        ui, vi = np.round(uv[..., 0]).astype(np.int64), np.round(uv[..., 1]).astype(np.int64)
         seen = (x >= ahead[0]) & (x <= ahead[1]) & (z > 0.1) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
         p = direct[np.clip(vi, 0, h - 1), np.clip(ui, 0, w - 1)]
         n = seen.sum(axis=1)
