@@ -35,11 +35,11 @@ def test_line_types_match_the_paint(city):
             assert ls.id in curbs
         elif ls.type == "stop_line":
             assert painted[ls.id].pattern == "stop"
-        else:
-            assert ls.type == "virtual" and ls.id not in painted
-    # every visible lane border is painted or a curb
+        else:   # virtual bounds, and the drivable area's unpainted edges in intersections
+            assert ls.type in ("virtual", "road_border") and ls.id not in painted and ls.id not in curbs
+    # every visible lane border is painted, a curb, or the edge of the drivable label
     for b in hd.lane_borders:
-        assert b.id in painted or b.id in curbs
+        assert b.id in painted or b.id in curbs or b.type == "road_border"
 
 
 def test_points_lie_on_the_terrain(city):

@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from .backend.localizer import BACKENDS, DEFAULT_PRIOR_SIGMA, Localizer, LocalizerConfig, localize_single_frame
 from .backend.search import (FINE_SIGMA_PX, SearchConfig, candidate_points, check_lane, global_search, lane_term,
-                             objective)
+                             objective, occlusion_mask)
 from .costmap import build_costmap
 from .datasets import read_lyft_sequence, sequence_odometry, step_sigmas
 from .datasets.sequence import Odometry, Sequence
@@ -427,7 +427,8 @@ def _searched_start(index: MapIndex, seq: Sequence, cfg: LocalizerConfig, first:
         fine = build_costmap(p, cfg.costmap, cfg.costmap_config)
         Tj = C @ T[None]
         pts = candidate_points(index, seq.camera, T0 @ T, cfg.border_range + 10.0)
-        total += np.nan_to_num(objective(pts, Tj, seq.camera, fine, T0 @ T, noise_sigma, cfg, FINE_SIGMA_PX)
+        total += np.nan_to_num(objective(pts, Tj, seq.camera, fine, T0 @ T, noise_sigma, cfg, FINE_SIGMA_PX,
+                                         road=occlusion_mask(p, cfg))
                                + lane_term(index, Tj, seq.camera, p, cfg, lane_weight), nan=np.inf, posinf=1e9)
     return candidates[int(np.argmin(total))], False
 

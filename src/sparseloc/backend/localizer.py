@@ -502,7 +502,8 @@ def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception:
     4 px, the σ single images were tuned with (the pose graph's ``lane_sigma_px`` is wider). A very weak prior at the
     initial pose keeps the unobserved direction (longitudinal on a straight road) from drifting;
     ``prior_sigma`` (6,) [ω rad, v m] replaces it when the start's uncertainty is known.
-    ``ground``: add the road-surface factor of the pose graph (``config.ground_sigma``; nothing
+    Each stage drops the border points the image hides (the pose graph's occlusion filter,
+    ``config.occlusion_px``; 0: keep all). ``ground``: add the road-surface factor of the pose graph (``config.ground_sigma``; nothing
     when it is None), which pins height, pitch and roll to the map's road plane. Table I leaves it
     out (lane borders only, as the paper defines it). On tuning drives 11 / 12 (200 trials per
     row) it raised D at ±1 m/±7.5° from 26 / 28 % to 44 / 42 % and D+ from 22 / 30 % to
@@ -524,7 +525,12 @@ def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception:
         cm_cfg = dataclasses.replace(cfg.costmap_config, cap=cap) if cap else cfg.costmap_config
         sig = sigma or cfg.lane_sigma_px
         cm = build_costmap(perception, cfg.costmap, cm_cfg)
-        pts = vis.points[subsample(len(vis.points), cfg.max_points)]
+        pts = vis.points
+        if cfg.occlusion_px > 0:
+            pts = pts[on_road(vis.uv, perception, cfg.occlusion_px)]
+            if not len(pts):
+                return T.matrix(), float("nan"), 0
+        pts = pts[subsample(len(pts), cfg.max_points)]
         graph = gtsam.NonlinearFactorGraph()
         weight = float(min(1.0, np.sqrt(cfg.single_frame_effective_points / max(len(pts), 1))))
         graph.add(lane_border_factor(X(0), pts, camera, cm, cm.cap, sig, cfg.lane_cauchy_k, weight))

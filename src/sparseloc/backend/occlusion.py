@@ -1,6 +1,6 @@
-"""The occlusion filter of the pose graph: map border points whose projection lies farther than
-a few pixels from any drivable pixel are dropped (a car, a wall or a hedge hides the road there,
-and the border the map puts there is not what the image shows)."""
+"""The occlusion filter of the pose graph and of single images: map border points whose
+projection lies farther than a few pixels from any drivable pixel are dropped (a car, a wall or
+a hedge hides the road there, and the border the map puts there is not what the image shows)."""
 
 from __future__ import annotations
 
@@ -32,6 +32,22 @@ def on_road(uv: np.ndarray, perception: PerceptionOutput, max_px: float, scale: 
            min(int(iu.max()) + grow + 1, ws), min(int(iv.max()) + grow + 1, hs))
     dist, _ = road_distance(perception, scale, box)
     return dist[iv - box[1], iu - box[0]] <= max_px * scale
+
+
+def road_mask(perception: PerceptionOutput, max_px: float, scale: float = 0.5):
+    """The test of :func:`on_road` for many pixel sets of one image: a function of pixels
+    (...,2) → bool (...) (within ``max_px`` of drivable area), on the whole image's distance
+    grid computed once (the global search projects the map from thousands of poses)."""
+    dist, s = road_distance(perception, scale)
+    hs, ws = dist.shape
+
+    def inside(uv: np.ndarray) -> np.ndarray:
+        uv = np.nan_to_num(np.asarray(uv, dtype=float), nan=-1.0)
+        iu = np.clip(np.round(uv[..., 0] * s), 0, ws - 1).astype(int)
+        iv = np.clip(np.round(uv[..., 1] * s), 0, hs - 1).astype(int)
+        return dist[iv, iu] <= max_px * s
+
+    return inside
 
 
 def road_distance(perception: PerceptionOutput, scale: float = 0.5,

@@ -50,6 +50,7 @@ from ..maps import MapIndex
 from ..observation import PerceptionOutput
 from .factors import cauchy_whiten, lane_border_error
 from .localizer import LocalizerConfig, localize_single_frame, subsample
+from .occlusion import road_mask
 
 FINE_SIGMA_PX = 4.0   # the fine stage's σ of localize_single_frame
 
@@ -215,14 +216,22 @@ def candidate_points(index: MapIndex, camera: PinholeCamera, T_world_vehicle, ra
     return pts if max_points is None else pts[subsample(len(pts), max_points)]
 
 
+def occlusion_mask(perception: PerceptionOutput, config: LocalizerConfig):
+    """The occlusion filter of one image for :func:`objective` (``config.occlusion_px`` from the
+    drivable area, :func:`~sparseloc.backend.occlusion.road_mask`); None when it is off (0)."""
+    return road_mask(perception, config.occlusion_px) if config.occlusion_px > 0 else None
+
+
 def visible_cost(points: np.ndarray, T_world_vehicle: np.ndarray, camera: PinholeCamera, cm, sigma: float,
-                 k: float, max_range: float, margin: float, min_depth: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+                 k: float, max_range: float, margin: float, min_depth: float = 0.1,
+                 road=None) -> tuple[np.ndarray, np.ndarray]:
     """Mean robust (Cauchy) border cost over the points each pose sees, and their number.
 
     Each of the H poses is scored on *its own* visible subset of the (P,3) candidate points —
     in front of the camera, within ``max_range`` m (horizontal) of it, projecting at least
-    ``margin`` px inside the image — the set :meth:`MapIndex.visible` gives the local solver
-    from that pose. A common
+    ``margin`` px inside the image, and (``road``: a function of pixels (...,2) → bool, e.g.
+    :func:`occlusion_mask`) not hidden from the road — the set the local solver uses from that
+    pose (:meth:`MapIndex.visible` and the occlusion filter). A common
     set taken from one pose would favour poses that look where that one looks.
     Returns (mean (H,), count (H,)); the mean is NaN where a pose sees no point.
     """
@@ -231,6 +240,8 @@ def visible_cost(points: np.ndarray, T_world_vehicle: np.ndarray, camera: Pinhol
     T_wc = T @ camera.T_vehicle_camera.matrix()[None]
     horiz = np.linalg.norm(np.asarray(points, float)[None, :, :2] - T_wc[:, None, :2, 3], axis=-1)
     seen = (z > min_depth) & (horiz <= max_range) & camera.inside(uv.reshape(-1, 2), margin).reshape(z.shape)
+    if road is not None:
+        seen &= road(uv)
     c, _ = cm.sample(np.where(seen[..., None], uv, -1e6).reshape(-1, 2))
     r, _ = cauchy_whiten(c.reshape(seen.shape) / sigma, k)
     n = seen.sum(axis=1)
@@ -287,16 +298,17 @@ def lane_term(index: MapIndex, T_world_vehicle: np.ndarray, camera: PinholeCamer
 
 def objective(points: np.ndarray, T_world_vehicle: np.ndarray, camera: PinholeCamera, cm, T_start,
               start_sigma: np.ndarray, config: LocalizerConfig, sigma: float, min_points: int = 5,
-              prior_weight: float = 1.0) -> np.ndarray:
+              prior_weight: float = 1.0, road=None) -> np.ndarray:
     """(H,) what the single-frame solver minimises, comparable across poses: the mean border
     cost of :func:`visible_cost` over each pose's own points, times the points the solver lets
     one image count as (``config.single_frame_effective_points``), plus the start prior's
     squared Mahalanobis distance (GTSAM's ``Logmap(T_start⁻¹·T)`` whitened by ``start_sigma``).
     Poses that see fewer than ``min_points`` points get inf; ``prior_weight`` scales the prior
-    term (below 1: the image has the larger say)."""
+    term (below 1: the image has the larger say); ``road``: :func:`occlusion_mask` of the image
+    (points it hides from a pose do not count for that pose)."""
     T = np.asarray(T_world_vehicle, dtype=float).reshape(-1, 4, 4)
     mean, n = visible_cost(points, T, camera, cm, sigma, config.lane_cauchy_k, config.border_range,
-                           config.image_margin)
+                           config.image_margin, road=road)
     P0 = as_pose3(T_start)
     sig = np.maximum(np.asarray(start_sigma, dtype=float).reshape(6), 1e-9)
     prior = np.array([np.sum((gtsam.Pose3.Logmap(P0.between(as_pose3(t))) / sig) ** 2) for t in T])
@@ -339,7 +351,9 @@ def global_search(index: MapIndex, camera: PinholeCamera, perception: Perception
     coarse = build_costmap(perception, config.costmap,
                            dataclasses.replace(config.costmap_config, cap=search.coarse_cap))
     few = pts[subsample(len(pts), search.coarse_points)]
-    scores = objective(few, poses, camera, coarse, T0, sigma6, config, search.coarse_sigma, prior_weight=prior_weight)
+    road = occlusion_mask(perception, config)
+    scores = objective(few, poses, camera, coarse, T0, sigma6, config, search.coarse_sigma,
+                       prior_weight=prior_weight, road=road)
     scores = scores + lane_term(index, poses, camera, perception, config, search.lane_weight)
     picked = _pick_distinct(np.argsort(scores, kind="stable"), poses, search.refine, search)
 
@@ -349,7 +363,8 @@ def global_search(index: MapIndex, camera: PinholeCamera, perception: Perception
                                         ground=ground)
         refined.append(T)
     fine = build_costmap(perception, config.costmap, config.costmap_config)
-    costs = objective(pts, np.stack(refined), camera, fine, T0, sigma6, config, FINE_SIGMA_PX, prior_weight=prior_weight)
+    costs = objective(pts, np.stack(refined), camera, fine, T0, sigma6, config, FINE_SIGMA_PX,
+                      prior_weight=prior_weight, road=road)
     costs = costs + lane_term(index, np.stack(refined), camera, perception, config, search.lane_weight)
     order = np.argsort(costs, kind="stable")
     best = int(order[0])
@@ -404,7 +419,8 @@ def check_lane(index: MapIndex, camera: PinholeCamera, perception: PerceptionOut
     fine = build_costmap(perception, config.costmap, config.costmap_config)
     pts = candidate_points(index, camera, T, config.border_range + 2.5 * lat_sigma_m + 2.0, SearchConfig().max_points)
     both = np.stack([T, T_alt])
-    here, there = (objective(pts, both, camera, fine, T, sigma, config, FINE_SIGMA_PX, prior_weight=prior_weight)
+    here, there = (objective(pts, both, camera, fine, T, sigma, config, FINE_SIGMA_PX, prior_weight=prior_weight,
+                             road=occlusion_mask(perception, config))
                    + lane_term(index, both, camera, perception, config, lane_weight))
     shift = float(pose_error(T, T_alt).lat)
     if not (np.isfinite(here) and np.isfinite(there)):     # too few points seen to compare
@@ -424,5 +440,5 @@ def _covariance(T: np.ndarray, pts: np.ndarray, camera: PinholeCamera, cm, confi
 
 
 __all__ = ["LaneCheck", "SearchConfig", "SearchResult", "check_lane", "global_search", "hypothesis_grid",
-           "hypothesis_poses", "objective", "ego_lane_cost", "lane_term",
+           "hypothesis_poses", "objective", "occlusion_mask", "ego_lane_cost", "lane_term",
            "candidate_points", "project_many", "score_poses", "snap_to_plane", "visible_cost"]

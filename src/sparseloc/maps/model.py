@@ -274,8 +274,10 @@ class HdMap:
 
     @property
     def lane_borders(self) -> list[LineString]:
-        """Visible bounds of road lanelets, each line once, ordered by id."""
+        """Visible bounds of road lanelets and every ``road_border`` line (the road's edge, also
+        where it bounds no lanelet: an intersection's corners), each line once, ordered by id."""
         ids = {b for ll in self.road_lanelets for b in (ll.left, ll.right)}
+        ids |= {i for i, ls in self.lines.items() if ls.type == "road_border"}
         return [self.lines[i] for i in sorted(ids) if self.lines[i].visible]
 
     @property

@@ -1,7 +1,9 @@
 """Seeded city generator: a street grid with curves, T- and X-intersections, 1–3 lanes per
 direction, markings, curbs, sidewalks, parking lanes with parked cars, traffic lights on poles
 and mast arms, buildings, trees and gentle hills. The result is a :class:`World` whose HdMap is
-exactly what is painted (line types match the paint), ready to be written as Lanelet2.
+exactly what is painted (line types match the paint), plus the drivable area's edges inside
+intersections as unpainted ``road_border`` lines (:mod:`sparseloc.sim.edges`: the label ends
+there), ready to be written as Lanelet2.
 
 Right-hand traffic. Geometry is built in 2D and lifted onto the terrain.
 """
@@ -13,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..maps import GeoOrigin, HdMap, Lanelet, LineString, TrafficLight, TrafficLightRule
+from .edges import drivable_edges
 from .world import Box3d, Curb, GroundPolygon, Marking, Terrain, Tree, World
 
 DEFAULT_ORIGIN = GeoOrigin(lat=48.99, lon=8.40, alt=115.0)
@@ -45,6 +48,7 @@ class CityConfig:
     building_prob: float = 0.85
     tree_spacing: tuple[float, float] = (9.0, 22.0)
     parked_occupancy: tuple[float, float] = (0.35, 0.85)
+    road_edges: bool = True                 # the drivable area's edges in intersections as road_border lines
     origin: GeoOrigin = DEFAULT_ORIGIN
 
 
@@ -538,6 +542,10 @@ def generate_city(seed: int = 0, config: CityConfig | None = None, name: str | N
         _build_intersection(bld, node, nodes[node], ends, bool(rng.random() < p))
 
     hd = HdMap(cfg.origin, bld.lines, bld.lanelets, bld.lights, bld.rules)
+    if cfg.road_edges:   # after every other element: their ids and the scenery stay as without
+        for P in drivable_edges(hd):
+            bld.line(P, "road_border", paint=False)
+        hd = HdMap(cfg.origin, bld.lines, bld.lanelets, bld.lights, bld.rules)
     lo = nodes.min(axis=0) - 60
     hi = nodes.max(axis=0) + 60
     bld.ground.append(GroundPolygon("grass", np.array([[lo[0], lo[1]], [hi[0], lo[1]],
