@@ -10,12 +10,14 @@ import pytest
 
 from sparseloc.backend.factors import ground_error, lane_border_error
 from sparseloc.backend.localizer import LocalizerConfig, localize_single_frame
+from sparseloc.backend.occlusion import on_road
 from sparseloc.backend.search import (
     SearchConfig,
     ego_lane_cost,
     global_search,
     hypothesis_grid,
     hypothesis_poses,
+    occlusion_mask,
     project_many,
     score_poses,
     snap_to_plane,
@@ -53,6 +55,31 @@ def test_vectorised_projection_and_score_equal_the_one_pose_code(drive):
         assert n[h] == len(own) and mean[h] == pytest.approx(float(np.mean(r**2)), rel=1e-9)
     assert np.argmin(score_poses(pts, np.concatenate([T_gt[None], poses]), seq.camera, cm.sample, cm.cap,
                                  4.0, 3.0)) == 0
+
+
+def test_each_pose_drops_the_points_the_image_hides_as_the_occlusion_filter_does(drive):
+    """visible_cost with the image's occlusion mask: per pose, the points the one-pose occlusion
+    filter (on_road at that pose's pixels) keeps — no more, no fewer, and the same mean."""
+    seq, _, index = drive
+    k = len(seq) // 3
+    per = OraclePerception(seq, index, seed=0)(k, seq.images[k])
+    cm = build_costmap(per, "d+", CFG.costmap_config)
+    road = occlusion_mask(per, CFG)
+    poses = seq.T_world_vehicle[k][None] @ perturbations(6, 1.0, 6.0, seed=4)
+    mean, n = visible_cost(index.points, poses, seq.camera, cm, 4.0, 3.0, CFG.border_range, CFG.image_margin,
+                           road=road)
+    _, n_all = visible_cost(index.points, poses, seq.camera, cm, 4.0, 3.0, CFG.border_range, CFG.image_margin)
+    dropped = 0
+    for h, T in enumerate(poses):
+        vis = index.visible(T, seq.camera, max_range=CFG.border_range, margin=CFG.image_margin)
+        keep = on_road(vis.uv, per, CFG.occlusion_px)
+        np.testing.assert_array_equal(road(vis.uv), keep)
+        own = vis.points[keep]
+        r, _ = lane_border_error(as_pose3(T), own, seq.camera, cm.sample, cm.cap, 4.0, 3.0)
+        assert n[h] == len(own) and mean[h] == pytest.approx(float(np.mean(r**2)), rel=1e-9)
+        dropped += n_all[h] - n[h]
+    assert dropped > 0                                   # the filter does something on these poses
+    assert occlusion_mask(per, LocalizerConfig(occlusion_px=0.0)) is None
 
 
 def test_grid_spans_the_start_uncertainty_and_respects_its_cap():

@@ -502,8 +502,11 @@ def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception:
     4 px, the σ single images were tuned with (the pose graph's ``lane_sigma_px`` is wider). A very weak prior at the
     initial pose keeps the unobserved direction (longitudinal on a straight road) from drifting;
     ``prior_sigma`` (6,) [ω rad, v m] replaces it when the start's uncertainty is known.
-    Each stage drops the border points the image hides (the pose graph's occlusion filter,
-    ``config.occlusion_px``; 0: keep all). ``ground``: add the road-surface factor of the pose graph (``config.ground_sigma``; nothing
+    The last stage drops the border points the image hides from the pose the earlier ones found
+    (the pose graph's occlusion filter, ``config.occlusion_px``; 0: keep all): from the start,
+    metres and degrees off, the road projects elsewhere and the filter would drop true borders
+    (tuning drive 11, oracle, ±1 m/±7.5°, no road plane: 48 % with no filter, 38.5 % filtering every
+    stage, 47 % the last). ``ground``: add the road-surface factor of the pose graph (``config.ground_sigma``; nothing
     when it is None), which pins height, pitch and roll to the map's road plane. Table I leaves it
     out (lane borders only, as the paper defines it). On tuning drives 11 / 12 (200 trials per
     row) it raised D at ±1 m/±7.5° from 26 / 28 % to 44 / 42 % and D+ from 22 / 30 % to
@@ -518,7 +521,7 @@ def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception:
     T = T0
     r = np.zeros(0)
     pts = np.zeros((0, 3))
-    for cap, sigma in stages:
+    for stage, (cap, sigma) in enumerate(stages):
         vis = hd_index.visible(T.matrix(), camera, max_range=cfg.border_range, margin=cfg.image_margin)
         if not len(vis.points):
             return T.matrix(), float("nan"), 0
@@ -526,7 +529,7 @@ def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception:
         sig = sigma or cfg.lane_sigma_px
         cm = build_costmap(perception, cfg.costmap, cm_cfg)
         pts = vis.points
-        if cfg.occlusion_px > 0:
+        if cfg.occlusion_px > 0 and stage == len(stages) - 1:
             pts = pts[on_road(vis.uv, perception, cfg.occlusion_px)]
             if not len(pts):
                 return T.matrix(), float("nan"), 0
