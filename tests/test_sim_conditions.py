@@ -45,7 +45,8 @@ SEED, LENGTH_KM, CITY = 3, 0.12, CityConfig(blocks_x=3, blocks_y=3)   # a drive 
 GOLDEN_SEED = 5
 # Digest of every file of simulate_drive_dataset(seed=5, length_km=0.12, city=3×3 blocks), written
 # by the simulator before the conditions existed (commit 152acc6). A deliberate change of the
-# simulator's output changes it: regenerate with folder_digest() and say so in the commit.
+# simulator's output changes it: regenerate with folder_digest() and say so in the commit. The
+# intersections' edges (CityConfig.road_edges) came later; without them the bytes are these.
 CLEAN_DRIVE_DIGEST = "a92e9f4e35e7ca119d2a9d6011b220d0562f0bfb43f392b86789456700d9cc89"
 
 
@@ -71,7 +72,10 @@ def drive_dataset(tmp_path_factory, name: str, specs: tuple[str, ...], seed: int
 
 @pytest.fixture(scope="module")
 def golden(tmp_path_factory):
-    return drive_dataset(tmp_path_factory, "golden", (), seed=GOLDEN_SEED)
+    out = tmp_path_factory.mktemp("golden") / "drive"
+    simulate_drive_dataset(out, seed=GOLDEN_SEED, length_km=LENGTH_KM, progress=False,
+                           city=CityConfig(blocks_x=3, blocks_y=3, road_edges=False))
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -156,6 +160,23 @@ def test_a_drive_without_conditions_is_byte_for_byte_the_drive_of_before(golden,
     for d in (golden, clean):
         assert "conditions" not in json.loads((d / "sparseloc_sim.json").read_text())
         assert not (d / "groundtruth" / "map.osm").exists()
+
+
+def test_the_intersections_edges_change_the_map_and_nothing_else(golden, tmp_path_factory):
+    """The default city (with the drivable area's edges as road_border lines) writes the same
+    images, labels, poses and odometry as the golden drive; its map.osm is the golden map plus
+    road_border lines."""
+    edged = drive_dataset(tmp_path_factory, "edged", (), seed=GOLDEN_SEED)
+    every = lambda root: {k: v for k, v in files(root, "**/*.*").items() if (root / k).is_file()}  # noqa: E731
+    a, b = every(golden), every(edged)
+    assert a.keys() == b.keys() and len(a) > 10
+    assert [k for k in a if a[k] != b[k]] == ["map.osm"]
+    before = read_lanelet2(golden / "map.osm", read_lyft_sequence(golden).map_origin)
+    after = read_lanelet2(edged / "map.osm", read_lyft_sequence(edged).map_origin)
+    added = set(after.lines) - set(before.lines)
+    assert added and {after.lines[i].type for i in added} == {"road_border"}
+    for i, ls in before.lines.items():
+        np.testing.assert_array_equal(after.lines[i].points, ls.points)
 
 
 def test_the_default_odometry_model_writes_what_it_wrote():

@@ -505,8 +505,9 @@ def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception:
     The last stage drops the border points the image hides from the pose the earlier ones found
     (the pose graph's occlusion filter, ``config.occlusion_px``; 0: keep all): from the start,
     metres and degrees off, the road projects elsewhere and the filter would drop true borders
-    (tuning drive 11, oracle, ±1 m/±7.5°, no road plane: 48 % with no filter, 38.5 % filtering every
-    stage, 47 % the last). ``ground``: add the road-surface factor of the pose graph (``config.ground_sigma``; nothing
+    (tuning drive 11, oracle, ±1 m/±7.5°, no road plane: 48 % with no filter, 38.5 % filtering
+    every stage, 47 % the last).
+    ``ground``: add the road-surface factor of the pose graph (``config.ground_sigma``; nothing
     when it is None), which pins height, pitch and roll to the map's road plane. Table I leaves it
     out (lane borders only, as the paper defines it). On tuning drives 11 / 12 (200 trials per
     row) it raised D at ±1 m/±7.5° from 26 / 28 % to 44 / 42 % and D+ from 22 / 30 % to

@@ -9,10 +9,10 @@ the corners, Argoverse 2's drivable-area polygons); :func:`drivable_edges` finds
 city generator can write them as ``road_border`` lines (:attr:`sparseloc.maps.HdMap.lane_borders`
 includes such lines that bound no lanelet).
 
-The union is rasterised at ``resolution`` (OpenCV ``fillPoly`` per lanelet, 4 bits of sub-pixel precision),
-its outline traced (``findContours``, outer edges and holes), and the outline points within
-``clearance`` of a visible border dropped; runs of at least ``min_length`` remain, simplified
-to within a twentieth of a metre.
+The union is rasterised at ``resolution`` (OpenCV ``fillPoly`` per lanelet, 4 bits of
+sub-pixel precision), its outline traced (``findContours``, outer edges and holes), and the
+outline points within ``clearance`` of a visible border dropped; runs of at least
+``min_length`` remain, simplified to within ``tolerance``.
 """
 
 from __future__ import annotations
