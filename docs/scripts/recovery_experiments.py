@@ -73,9 +73,13 @@ def check(args, seq, hd, index) -> None:
     t = seq.timestamps - seq.timestamps[0]
     for seed in range(args.seeds):
         p = per if args.cache else OraclePerception(seq, index, seed=seed)
-        run = localize_sequence(seq, hd, p, LocalizerConfig(), seed=seed, progress=False, recovery=rec, jump=jump,
-                                init_noise=None if args.init_sigma is None else gnss_noise(*args.init_sigma),
-                                search_start=args.init_sigma is not None)
+        try:
+            run = localize_sequence(seq, hd, p, LocalizerConfig(), seed=seed, progress=False, recovery=rec,
+                                    jump=jump, search_start=args.init_sigma is not None,
+                                    init_noise=None if args.init_sigma is None else gnss_noise(*args.init_sigma))
+        except InputError as e:     # the searched start off every road: localize refuses it
+            print(f"seed {seed}: refused ({e})", flush=True)
+            continue
         lat = np.abs(pose_error(seq.T_world_vehicle, run.poses).lat)
         reinit = ", ".join(f"frame {r['frame']} ({r['reason']})" for r in run.reinitialisations) or "none"
         line = f"seed {seed}: MAE lat {lat.mean():.3f} m, max {lat.max():.2f} m; re-initialisations: {reinit}"

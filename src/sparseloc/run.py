@@ -313,7 +313,7 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
             if check_overlap and name == next(iter(configs)):   # the drive must overlap the map from the found start
                 problem = map_overlap_problem(index, seq, start, odo, cfg)
                 if problem:
-                    raise InputError(None, problem)
+                    raise InputError(None, f"from the start the search found (--init-sigma): {problem}")
         elif first is not None:   # align the prior with the first image (single-image solver)
             start = localize_single_frame(index, seq.camera, first, T0, cfg, prior_sigma=prior_sigma / 2)[0]
         locs[name].initialize(seq.timestamps[0], start, sigma)
