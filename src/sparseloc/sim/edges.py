@@ -21,22 +21,10 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..maps import HdMap
+from ..maps import HdMap, resample_polyline
 from .shapes import lanelet_polygon
 
 _SUBPIXEL = 4   # bits of fillPoly's fixed-point coordinates
-
-
-def _densify(points: np.ndarray, step: float) -> np.ndarray:
-    """(K,2) the polyline's points with at most ``step`` between neighbours."""
-    P = np.asarray(points, dtype=float)[:, :2]
-    if len(P) < 2:
-        return P
-    out = [P[:1]]
-    for a, b in zip(P[:-1], P[1:]):
-        n = max(1, int(np.ceil(np.linalg.norm(b - a) / step)))
-        out.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
-    return np.concatenate(out)
 
 
 def drivable_edges(hd: HdMap, resolution: float = 0.1, clearance: float = 0.4, min_length: float = 2.0,
@@ -60,7 +48,7 @@ def drivable_edges(hd: HdMap, resolution: float = 0.1, clearance: float = 0.4, m
     # neighbouring lanelets share their bounds; closing seals the hairline gaps rasterising leaves
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     contours, _ = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
-    visible = [_densify(ls.points, resolution) for ls in hd.lane_borders if len(ls.points)]
+    visible = [resample_polyline(ls.points, resolution)[:, :2] for ls in hd.lane_borders if len(ls.points)]
     tree = cKDTree(np.concatenate(visible)) if visible else None
     out: list[np.ndarray] = []
     for c in contours:
