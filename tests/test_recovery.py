@@ -5,14 +5,16 @@ the odometry teleport of --inject-jump, and the pose graph repairing it."""
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
 
-from sparseloc.backend.localizer import DEFAULT_PRIOR_SIGMA, LocalizerConfig, localize_single_frame
+from sparseloc.backend.hypotheses import HypothesesConfig, StartHypotheses, shifted_along
+from sparseloc.backend.localizer import DEFAULT_PRIOR_SIGMA, Localizer, LocalizerConfig, localize_single_frame
 from sparseloc.backend.search import SearchConfig, check_lane, global_search
 from sparseloc.backend.start import aligned_start, searched_start
-from sparseloc.datasets import sequence_odometry
+from sparseloc.datasets import sequence_odometry, step_sigmas
 from sparseloc.errors import InputError
 from sparseloc.geometry import matrices_from_xyz_ypr, pose_error
 from sparseloc.observation import PerceptionOutput
@@ -182,3 +184,80 @@ def test_the_ego_lane_term_picks_the_start_the_borders_cannot(drive, seed):
                                 recovery=RecoveryConfig(check_every=0, lane_weight=w))
         lat[w] = float(np.ravel(pose_error(seq.T_world_vehicle[:1], run.poses[:1]).lat)[0])
     assert abs(lat[0.0]) > 2.5 and abs(lat[1.0]) < 0.5, lat
+
+
+def test_shifted_along_moves_the_pose_along_its_own_heading():
+    T = matrices_from_xyz_ypr(np.array([[10.0, -3.0, 0.5]]), np.radians([[30.0, 2.0, -1.0]]))[0]
+    S = shifted_along(T, [-4.0, 0.0, 2.5])
+    for s, Ts in zip([-4.0, 0.0, 2.5], S):
+        np.testing.assert_allclose(Ts[:3, :3], T[:3, :3], atol=1e-12)
+        np.testing.assert_allclose(Ts[:3, 3], T[:3, 3] + s * T[:3, 0], atol=1e-12)   # the pose's x axis
+
+
+def test_start_hypotheses_along_the_road_keep_the_one_the_images_fit(drive):
+    """The first pose 4 m ahead of the truth: one pose graph from there runs up to 3.1 m aside
+    (measured) in the first 30 s; the hypotheses 4 m back, there and 4 m on keep the one 4 m back
+    (the truth; decided at frame 4) and drop the others for their fit, and from then on the
+    estimate is that hypothesis's own pose graph's (within 0.12 m laterally)."""
+    seq, hd, index = drive
+    seq = _head(seq, 150)
+    cfg, odo_seed = LocalizerConfig(), 0
+    T_ahead = shifted_along(seq.T_world_vehicle[0], [4.0])[0]
+    orc = OraclePerception(seq, index, seed=0)
+    odo, model, _ = sequence_odometry(seq, odo_seed)
+    step_of = {round(float(t), 6): i for i, t in enumerate(odo.t_to)}
+    sig = step_sigmas(odo, model)
+    single, back = Localizer(hd, seq.camera, cfg, index), Localizer(hd, seq.camera, cfg, index)
+    single.initialize(seq.timestamps[0], T_ahead, DEFAULT_PRIOR_SIGMA)
+    back.initialize(seq.timestamps[0], shifted_along(T_ahead, [-4.0])[0], DEFAULT_PRIOR_SIGMA)
+    hyps = StartHypotheses.start(lambda: Localizer(hd, seq.camera, cfg, index), index, seq.timestamps[0], T_ahead,
+                                 DEFAULT_PRIOR_SIGMA, HypothesesConfig(shifts_m=(-4.0, 0.0, 4.0)))
+    lat_single, lat_hyp, resolved_at = [], [], None
+    for k in range(len(seq)):
+        t = float(seq.timestamps[k])
+        i = step_of.get(round(t, 6))
+        delta, s = (odo.deltas[i], sig[i]) if (k > 0 and i is not None) else (None, None)
+        p = orc(k, seq.images[k])
+        lat_single.append(pose_error(seq.T_world_vehicle[k], single.step(t, p, delta, s).pose).lat)
+        est, ref = hyps.step(t, p, delta, s), back.step(t, p, delta, s)
+        lat_hyp.append(pose_error(seq.T_world_vehicle[k], est.pose).lat)
+        if hyps.resolved:
+            resolved_at = k if resolved_at is None else resolved_at
+            np.testing.assert_array_equal(est.pose, ref.pose)     # the kept one's own pose graph
+    assert resolved_at is not None and hyps.best == -4.0, hyps.summary()
+    assert all("worse than -4 m" in r for _, r in hyps.dropped.values()), hyps.dropped
+    lat_single, lat_hyp = np.abs(lat_single), np.abs(lat_hyp)
+    assert lat_single[resolved_at:].max() > 0.3
+    assert np.all(lat_hyp[resolved_at:] < 0.3), lat_hyp[resolved_at:].max()
+    summary = hyps.summary()
+    assert summary["kept_m"] == -4.0 and set(summary["dropped"]) == {"+0", "+4"}
+
+
+def test_localize_init_sigma_writes_the_kept_hypothesis_pose_graph_from_the_first_frame(drive, tmp_path):
+    """``localize --init-sigma``: metrics.json names the shifts tried, the one kept, why each
+    other was dropped and those still undecided when the drive ended (this 40 s drive: three
+    within 1 m of the kept one), and the trajectory written is, from frame 0, what a single pose
+    graph from the searched start moved by the kept shift gives (the same run with that shift
+    alone)."""
+    from click.testing import CliRunner
+
+    from sparseloc.__main__ import main
+    from sparseloc.evaluation import read_tum
+
+    seq, hd, index = drive
+    seed = 2
+    r = CliRunner().invoke(main, ["localize", "--sequence", str(seq.root), "--oracle", "--init-sigma", "3", "10",
+                                  "--seed", str(seed), "--out", str(tmp_path / "run")])
+    assert r.exit_code == 0, r.output
+    h = json.loads((tmp_path / "run" / "metrics.json").read_text())["start_hypotheses"]
+    assert h["shifts_m"] == list(HypothesesConfig().shifts_m)
+    others = {f"{s:+g}" for s in h["shifts_m"] if s != h["kept_m"]}
+    assert h["dropped"] and set(h["dropped"]) | {f"{s:+g}" for s in h["undecided_m"]} == others
+    assert all("worse than" in d["reason"] for d in h["dropped"].values())
+    assert (h["decided_frame"] is None) == bool(h["undecided_m"])
+    assert f"moved {h['kept_m']:+g} m along the road" in r.output
+    _, poses = read_tum(tmp_path / "run" / "trajectory.tum")
+    only = localize_sequence(seq, hd, OraclePerception(seq, index, seed=seed), LocalizerConfig(), seed=seed,
+                             progress=False, init_noise=gnss_noise(3.0, 10.0), search_start=True,
+                             recovery=RecoveryConfig(check_every=0, hypotheses=HypothesesConfig(shifts_m=(h["kept_m"],))))
+    np.testing.assert_allclose(poses[:, :3, 3], only.poses[:, :3, 3], atol=1e-4)

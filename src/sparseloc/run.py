@@ -20,6 +20,7 @@ import gtsam
 import numpy as np
 from tqdm import tqdm
 
+from .backend.hypotheses import HypothesesConfig, StartHypotheses
 from .backend.localizer import BACKENDS, DEFAULT_PRIOR_SIGMA, Localizer, LocalizerConfig
 from .backend.search import check_lane
 from .backend.start import aligned_start, searched_start
@@ -47,7 +48,9 @@ class RecoveryConfig:
     re-initialise the pose graph at the search's pose (``check_every = 0``: no checks).
     ``lane_weight``: the ego-lane term (:func:`~sparseloc.backend.search.lane_term`) in the
     start's search and in the checks: lanes with the same borders look alike, the network's
-    direct / alternative classes do not (docs/backend.md, "Recovery")."""
+    direct / alternative classes do not (docs/backend.md, "Recovery"). ``hypotheses``: after a
+    searched start, that start moved along the road, each with its own pose graph until the images
+    choose (:class:`~sparseloc.backend.hypotheses.StartHypotheses`; None: the start as found)."""
 
     init_frames: int = 5
     lane_weight: float = 1.0
@@ -57,6 +60,7 @@ class RecoveryConfig:
     lat_sigma_m: float = 1.8
     min_shift_m: float = 2.0
     ratio: float = 3.0
+    hypotheses: HypothesesConfig | None = HypothesesConfig()
 
 
 def gnss_noise(sigma_m: float, sigma_deg: float) -> np.ndarray:
@@ -109,6 +113,7 @@ class LocalizationResult:
     frames_without_map: int = 0            # frames with perception that added no map factor
     rejected_lights: int = 0               # light associations refused by the innovation gate
     reinitialisations: tuple[dict, ...] = ()   # {frame, t, reason} of each re-initialisation
+    start_hypotheses: dict | None = None       # StartHypotheses.summary() of a searched start
 
 
 def initial_pose(seq: Sequence, seed: int = 0, init_noise: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -269,9 +274,25 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
     strikes: dict[str, list] = {name: [] for name in configs}   # the disagreeing lane checks in a row
     warned: set[str] = set()
     skipped: list[int] = []
+    hyps: dict[str, StartHypotheses] = {}     # the start's hypotheses along the road, by config
+
+    def store(name: str, k: int, est, scale_k: float, yaw_bias_k: float) -> None:
+        poses, covs, npts, nl, scale, yaw_bias = out[name]
+        poses[k], covs[k], npts[k], nl[k] = est.pose, est.covariance, est.border_points, est.lights
+        scale[k], yaw_bias[k] = scale_k, yaw_bias_k
+        rejected[name][k] = est.rejected_lights
+        no_map[name][k] = perception is not None and k not in skipped and est.border_points == 0 and est.lights == 0
+
+    def settle(name: str) -> None:
+        """The frames so far from the best start hypothesis's own pose graph."""
+        for j, (est, scale_j, yaw_bias_j) in enumerate(hyps[name].history.get(hyps[name].best, ())):
+            store(name, j, est, scale_j, yaw_bias_j)
 
     def results(n: int) -> dict[str, LocalizationResult]:
         """The results of frames 0 … n − 1."""
+        for name in hyps:
+            if locs[name] is hyps[name]:   # still undecided: the best so far
+                settle(name)
         gt = seq.T_world_vehicle[:n]
         return {name: LocalizationResult(seq.timestamps[:n].copy(), poses[:n].copy(), covs[:n].copy(),
                                          npts[:n].copy(), nl[:n].copy(), trajectory_metrics(gt, poses[:n]),
@@ -280,7 +301,8 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
                                          yaw_bias[:n].copy() if configs[name].estimate_yaw_bias else None,
                                          tuple(k for k in skipped if k < n), int(no_map[name][:n].sum()),
                                          int(rejected[name][:n].sum()),
-                                         tuple(r for r in reinits[name] if r["frame"] < n))
+                                         tuple(r for r in reinits[name] if r["frame"] < n),
+                                         hyps[name].summary() if name in hyps else None)
                 for name, (poses, covs, npts, nl, scale, yaw_bias) in out.items()}
 
     early: dict[int, PerceptionOutput | None] = {}   # frames the start's search perceived
@@ -327,6 +349,11 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
                 tqdm.write(f"warning: {name}: the drive from the start the search found (--init-sigma) leaves "
                            "the map's roads; starting from the fix itself", file=sys.stderr)
                 start, sigma = T0, prior_sigma
+            if rec.hypotheses is not None:   # the start moved along the road, the images choosing
+                hyps[name] = locs[name] = StartHypotheses.start(
+                    lambda cfg=cfg: Localizer(hd, seq.camera, cfg, index), index, seq.timestamps[0], start, sigma,
+                    rec.hypotheses)
+                continue
         elif first is not None:   # align the prior with the first images (the global search on each)
             start = aligned_start(index, seq, cfg, first, T0, noise_sigma, odo, step_of, rec.init_frames,
                                   perceive_early, rec.lane_weight)
@@ -345,22 +372,22 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
                 on_frame(k, p)
             i = step_of.get(round(t, 6))
             delta = odo.deltas[i] if (k > 0 and i is not None) else None
-            for name, loc in locs.items():
+            for name in locs:
+                loc = locs[name]
                 try:
                     est = loc.step(t, p, delta, sig[i] if i is not None else None)
+                    if isinstance(loc, StartHypotheses) and loc.resolved:
+                        settle(name)
+                        locs[name] = loc = loc.localizer
                 except RuntimeError as e:   # GTSAM: indeterminate (singular) linear system
                     raise LocalizationError(f"{name}: the pose graph became singular at frame {k} "
                                             f"(t = {t:.2f} s): {str(e).strip().splitlines()[0]}",
                                             results(k) if k > 0 else None) from None
-                if p is not None and rec.check_every and k >= rec.check_from and (
+                if p is not None and rec.check_every and k >= rec.check_from and isinstance(loc, Localizer) and (
                         k % rec.check_every == 0 or strikes[name]):
                     est = _lane_check(index, seq.camera, loc, est, p, t, k, rec, strikes, reinits, name, float(t0))
-                poses, covs, npts, nl, scale, yaw_bias = out[name]
-                poses[k], covs[k], npts[k], nl[k] = est.pose, est.covariance, est.border_points, est.lights
-                scale[k], yaw_bias[k] = loc.scale, loc.yaw_bias
-                rejected[name][k] = est.rejected_lights
+                store(name, k, est, loc.scale, loc.yaw_bias)
                 if perception is not None and k not in skipped:
-                    no_map[name][k] = est.border_points == 0 and est.lights == 0
                     run = no_map[name][max(0, k - NO_MAP_WARN_FRAMES + 1):k + 1]
                     if len(run) == NO_MAP_WARN_FRAMES and run.all() and name not in warned:
                         warned.add(name)
@@ -428,6 +455,8 @@ def write_results(out: Path, seq: Sequence, res: LocalizationResult, extra: dict
     metrics["frames_without_map"] = int(res.frames_without_map)
     metrics["rejected_lights"] = int(res.rejected_lights)
     metrics["reinitialisations"] = [dict(r) for r in res.reinitialisations]
+    if res.start_hypotheses is not None:
+        metrics["start_hypotheses"] = res.start_hypotheses
     metrics.update(extra or {})
     tmp = out / "metrics.json.tmp"
     tmp.write_text(json.dumps(metrics, indent=2))
