@@ -7,11 +7,14 @@ Usage:
       searched start (right: |lat| < 0.5 m and |yaw| < 2.5°), and how many of the seeds are right
   python docs/scripts/recovery_experiments.py check --drive DIR [--lane-weight 1] [--strikes 3]
       [--jump FRAME,DX,DY] [--cache DIR] [--init-sigma M DEG] [--seeds 1] [--no-check]
+      [--start-shifts S,S,... | none] [--frames-of-check N]
       the whole drive with the lane check on: re-initialisations, MAE / max |lat|; the shipped
       network's cached outputs with --cache (see backend_equivalence.py), else the oracle;
       --init-sigma also starts from a perturbed fix (search_start) and prints from when on the
       lateral error stays < 0.3 m, and the MAE lat after 10 s beside a start from the truth;
       --no-align starts the pose graph at the prior itself (no alignment with the first images)
+      --start-shifts -4,-2,0,2,4 (or none) sets the start's hypotheses along the road (default:
+      localize's, -4 ... +4 m in 1 m steps); --frames-of-check N runs the first N frames only
   python docs/scripts/recovery_experiments.py lon-hypotheses --drive DIR --cache DIR --frames 200
       [--seeds 4] [--shifts -4,-2,0,2,4]
       the searched 3 m / 10° start moved along the road by each shift, each run through the first
@@ -74,8 +77,14 @@ def check(args, seq, hd, index) -> None:
     if args.cache:
         from backend_equivalence import CachedPerception
         per = CachedPerception(seq, args.cache / args.drive.name)
-    rec = RecoveryConfig(lane_weight=args.lane_weight, strikes=args.strikes,
+    hyp = RecoveryConfig.hypotheses
+    if args.start_shifts is not None:
+        hyp = None if args.start_shifts == "none" else dataclasses.replace(
+            hyp, shifts_m=tuple(float(v) for v in args.start_shifts.split(",")))
+    rec = RecoveryConfig(lane_weight=args.lane_weight, strikes=args.strikes, hypotheses=hyp,
                          check_every=0 if args.no_check else RecoveryConfig.check_every)
+    if args.frames_of_check:
+        seq = head(seq, args.frames_of_check)
     jump = None if args.jump is None else (int(args.jump[0]), args.jump[1], args.jump[2])
     t = seq.timestamps - seq.timestamps[0]
     for seed in range(args.seeds):
@@ -101,6 +110,10 @@ def check(args, seq, hd, index) -> None:
             good = next((i for i in range(len(lat)) if np.all(lat[i:] < 0.3) or np.all(lat[i:i + 50] < 0.3)), None)
             line += (f"; |lat| < 0.3 m from t = {'never' if good is None else f'{t[good]:.1f} s'}, MAE lat after"
                      f" 10 s {lat[rest].mean():.3f} m (from the truth {lat_ref[rest].mean():.3f} m)")
+            h = run.start_hypotheses
+            if h is not None:
+                line += (f"; kept {h['kept_m']:+g} m, decided at frame {h['decided_frame']}"
+                         + (f" ({', '.join(f'{s:+g}' for s in h['undecided_m'])} m undecided)" if h["undecided_m"] else ""))
         print(line, flush=True)
 
 
@@ -123,7 +136,7 @@ def lon_hypotheses(args, seq, hd, index) -> None:
             J = matrices_from_xyz_ypr(np.array([[dx, 0.0, 0.0]]), np.zeros((1, 3)))[0]
             run_mod.searched_start = lambda *a, J=J, **k: (lambda r: (r[0] @ J, r[1]))(searched(*a, **k))
             run = localize_sequence(seq, hd, per, cfg, seed=seed, progress=False, search_start=True,
-                                    init_noise=gnss_noise(3.0, 10.0), recovery=RecoveryConfig(check_every=0))
+                                    init_noise=gnss_noise(3.0, 10.0), recovery=RecoveryConfig(check_every=0, hypotheses=None))
             run_mod.searched_start = searched
             score = 0.0
             for k in range(0, len(seq), 2):
@@ -152,6 +165,9 @@ def main() -> None:
     ap.add_argument("--init-sigma", nargs=2, type=float, default=None)
     ap.add_argument("--no-check", action="store_true", help="check: no lane checks (the start's search only)")
     ap.add_argument("--no-align", action="store_true", help="check: the pose graph starts at the prior itself")
+    ap.add_argument("--start-shifts", default=None,
+                    help="check: the start hypotheses along the road, e.g. -4,-2,0,2,4, or none (default: localize's)")
+    ap.add_argument("--frames-of-check", type=int, default=None, help="check: only the first N frames of the drive")
     ap.add_argument("--shifts", type=lambda v: [float(x) for x in v.split(",")], default=[-4.0, -2.0, 0.0, 2.0, 4.0])
     args = ap.parse_args()
     args.seeds = args.seeds or {"start": 20, "check": 1}.get(args.what, 4)
