@@ -257,7 +257,8 @@ def test_localize_init_sigma_writes_the_kept_hypothesis_pose_graph_from_the_firs
     assert (h["decided_frame"] is None) == bool(h["undecided_m"])
     assert f"moved {h['kept_m']:+g} m along the road" in r.output
     _, poses = read_tum(tmp_path / "run" / "trajectory.tum")
-    only = localize_sequence(seq, hd, OraclePerception(seq, index, seed=seed), LocalizerConfig(), seed=seed,
+    n = 120        # the pose graph is causal: the first frames alone give the same poses
+    only = localize_sequence(_head(seq, n), hd, OraclePerception(seq, index, seed=seed), LocalizerConfig(), seed=seed,
                              progress=False, init_noise=gnss_noise(3.0, 10.0), search_start=True,
                              recovery=RecoveryConfig(check_every=0, hypotheses=HypothesesConfig(shifts_m=(h["kept_m"],))))
-    np.testing.assert_allclose(poses[:, :3, 3], only.poses[:, :3, 3], atol=1e-4)
+    np.testing.assert_allclose(poses[:n, :3, 3], only.poses[:, :3, 3], atol=1e-4)
