@@ -10,7 +10,7 @@ import json
 import numpy as np
 import pytest
 
-from sparseloc.backend.hypotheses import HypothesesConfig, StartHypotheses, shifted_along
+from sparseloc.backend.hypotheses import HypothesesConfig, StartHypotheses, label, offset_poses, offsets
 from sparseloc.backend.localizer import DEFAULT_PRIOR_SIGMA, Localizer, LocalizerConfig, localize_single_frame
 from sparseloc.backend.search import SearchConfig, check_lane, global_search
 from sparseloc.backend.start import aligned_start, searched_start
@@ -186,32 +186,40 @@ def test_the_ego_lane_term_picks_the_start_the_borders_cannot(drive, seed):
     assert abs(lat[0.0]) > 2.5 and abs(lat[1.0]) < 0.5, lat
 
 
-def test_shifted_along_moves_the_pose_along_its_own_heading():
+def test_offset_poses_move_the_pose_in_its_own_frame():
     T = matrices_from_xyz_ypr(np.array([[10.0, -3.0, 0.5]]), np.radians([[30.0, 2.0, -1.0]]))[0]
-    S = shifted_along(T, [-4.0, 0.0, 2.5])
-    for s, Ts in zip([-4.0, 0.0, 2.5], S):
+    offs = [(-4.0, 0.0), (0.0, 0.0), (2.5, -3.5)]
+    for (a, d), Ts in zip(offs, offset_poses(T, offs)):
         np.testing.assert_allclose(Ts[:3, :3], T[:3, :3], atol=1e-12)
-        np.testing.assert_allclose(Ts[:3, 3], T[:3, 3] + s * T[:3, 0], atol=1e-12)   # the pose's x axis
+        np.testing.assert_allclose(Ts[:3, 3], T[:3, 3] + a * T[:3, 0] + d * T[:3, 1], atol=1e-12)   # x ahead, y left
+    assert offsets(HypothesesConfig(shifts_m=(-1.0, 1.0), lateral_m=(3.5,), lateral_along_m=(0.0,))) == [
+        (-1.0, 0.0), (1.0, 0.0), (0.0, 3.5)]
+    assert label((2.0, 0.0)) == "+2 m" and label((0.0, -3.5)) == "+0 m, -3.5 m across"
 
 
-def test_start_hypotheses_along_the_road_keep_the_one_the_images_fit(drive):
-    """The first pose 4 m ahead of the truth: one pose graph from there runs up to 3.1 m aside
-    (measured) in the first 30 s; the hypotheses 4 m back, there and 4 m on keep the one 4 m back
-    (the truth; decided at frame 4) and drop the others for their fit, and from then on the
-    estimate is that hypothesis's own pose graph's (within 0.12 m laterally)."""
+@pytest.mark.parametrize("off,config,truth", [
+    ((4.0, 0.0), HypothesesConfig(shifts_m=(-4.0, 0.0, 4.0), lateral_m=()), "-4 m"),
+    ((0.0, 3.5), HypothesesConfig(shifts_m=(0.0,), lateral_m=(-3.5,), lateral_along_m=(0.0,)), "+0 m, -3.5 m across"),
+])
+def test_start_hypotheses_keep_the_one_the_images_fit(drive, off, config, truth):
+    """The first pose 4 m ahead of the truth, or 3.5 m to its left (a lane over): one pose graph
+    from there runs more than 0.3 m aside in the first 30 s (measured: up to 3.1 m from the start
+    ahead, 6.4 m from the one aside); the hypotheses keep the one at the truth (decided at frame 4 / 5) and drop
+    the others for their fit, and from then on the estimate is that hypothesis's own pose graph's
+    (within 0.12 m laterally)."""
     seq, hd, index = drive
     seq = _head(seq, 150)
-    cfg, odo_seed = LocalizerConfig(), 0
-    T_ahead = shifted_along(seq.T_world_vehicle[0], [4.0])[0]
+    cfg = LocalizerConfig()
+    T_off = offset_poses(seq.T_world_vehicle[0], [off])[0]
     orc = OraclePerception(seq, index, seed=0)
-    odo, model, _ = sequence_odometry(seq, odo_seed)
+    odo, model, _ = sequence_odometry(seq, 0)
     step_of = {round(float(t), 6): i for i, t in enumerate(odo.t_to)}
     sig = step_sigmas(odo, model)
     single, back = Localizer(hd, seq.camera, cfg, index), Localizer(hd, seq.camera, cfg, index)
-    single.initialize(seq.timestamps[0], T_ahead, DEFAULT_PRIOR_SIGMA)
-    back.initialize(seq.timestamps[0], shifted_along(T_ahead, [-4.0])[0], DEFAULT_PRIOR_SIGMA)
-    hyps = StartHypotheses.start(lambda: Localizer(hd, seq.camera, cfg, index), index, seq.timestamps[0], T_ahead,
-                                 DEFAULT_PRIOR_SIGMA, HypothesesConfig(shifts_m=(-4.0, 0.0, 4.0)))
+    single.initialize(seq.timestamps[0], T_off, DEFAULT_PRIOR_SIGMA)
+    back.initialize(seq.timestamps[0], seq.T_world_vehicle[0], DEFAULT_PRIOR_SIGMA)
+    hyps = StartHypotheses.start(lambda: Localizer(hd, seq.camera, cfg, index), index, seq.timestamps[0], T_off,
+                                 DEFAULT_PRIOR_SIGMA, config)
     lat_single, lat_hyp, resolved_at = [], [], None
     for k in range(len(seq)):
         t = float(seq.timestamps[k])
@@ -223,22 +231,22 @@ def test_start_hypotheses_along_the_road_keep_the_one_the_images_fit(drive):
         lat_hyp.append(pose_error(seq.T_world_vehicle[k], est.pose).lat)
         if hyps.resolved:
             resolved_at = k if resolved_at is None else resolved_at
-            np.testing.assert_array_equal(est.pose, ref.pose)     # the kept one's own pose graph
-    assert resolved_at is not None and hyps.best == -4.0, hyps.summary()
-    assert all("worse than -4 m" in r for _, r in hyps.dropped.values()), hyps.dropped
+            np.testing.assert_allclose(est.pose, ref.pose, atol=1e-6)     # the kept one's own pose graph
+    summary = hyps.summary()
+    assert resolved_at is not None and summary["kept"] == truth, summary
+    assert all(f"worse than {truth}" in r for _, r in hyps.dropped.values()), hyps.dropped
     lat_single, lat_hyp = np.abs(lat_single), np.abs(lat_hyp)
     assert lat_single[resolved_at:].max() > 0.3
     assert np.all(lat_hyp[resolved_at:] < 0.3), lat_hyp[resolved_at:].max()
-    summary = hyps.summary()
-    assert summary["kept_m"] == -4.0 and set(summary["dropped"]) == {"+0", "+4"}
+    assert set(summary["dropped"]) == {label(o) for o in offsets(config)} - {truth}
 
 
 def test_localize_init_sigma_writes_the_kept_hypothesis_pose_graph_from_the_first_frame(drive, tmp_path):
-    """``localize --init-sigma``: metrics.json names the shifts tried, the one kept, why each
-    other was dropped and those still undecided when the drive ended (this 40 s drive: three
-    within 1 m of the kept one), and the trajectory written is, from frame 0, what a single pose
-    graph from the searched start moved by the kept shift gives (the same run with that shift
-    alone)."""
+    """``localize --init-sigma``: metrics.json names the offsets tried, the one kept, why each
+    other was dropped and those still undecided when the drive ended (this 40 s drive can end
+    before the images tell neighbours 1 m apart along the road apart), and the trajectory written
+    is, from frame 0, what a single pose graph from the searched start moved by the kept offset
+    gives (the same run with that offset alone)."""
     from click.testing import CliRunner
 
     from sparseloc.__main__ import main
@@ -250,15 +258,18 @@ def test_localize_init_sigma_writes_the_kept_hypothesis_pose_graph_from_the_firs
                                   "--seed", str(seed), "--out", str(tmp_path / "run")])
     assert r.exit_code == 0, r.output
     h = json.loads((tmp_path / "run" / "metrics.json").read_text())["start_hypotheses"]
-    assert h["shifts_m"] == list(HypothesesConfig().shifts_m)
-    others = {f"{s:+g}" for s in h["shifts_m"] if s != h["kept_m"]}
-    assert h["dropped"] and set(h["dropped"]) | {f"{s:+g}" for s in h["undecided_m"]} == others
+    assert h["offsets_m"] == [list(o) for o in offsets(HypothesesConfig())]
+    assert h["kept"] == label(tuple(h["kept_m"]))
+    others = {label(tuple(o)) for o in h["offsets_m"]} - {h["kept"]}
+    assert h["dropped"] and set(h["dropped"]) | set(h["undecided"]) == others
     assert all("worse than" in d["reason"] for d in h["dropped"].values())
-    assert (h["decided_frame"] is None) == bool(h["undecided_m"])
-    assert f"moved {h['kept_m']:+g} m along the road" in r.output
+    assert (h["decided_frame"] is None) == bool(h["undecided"])
+    assert f"moved {h['kept']} (along the road)" in r.output
     _, poses = read_tum(tmp_path / "run" / "trajectory.tum")
     n = 120        # the pose graph is causal: the first frames alone give the same poses
+    along, across = h["kept_m"]
+    alone = HypothesesConfig(shifts_m=(), lateral_m=(across,), lateral_along_m=(along,))
     only = localize_sequence(_head(seq, n), hd, OraclePerception(seq, index, seed=seed), LocalizerConfig(), seed=seed,
                              progress=False, init_noise=gnss_noise(3.0, 10.0), search_start=True,
-                             recovery=RecoveryConfig(check_every=0, hypotheses=HypothesesConfig(shifts_m=(h["kept_m"],))))
+                             recovery=RecoveryConfig(check_every=0, hypotheses=alone))
     np.testing.assert_allclose(poses[:n, :3, 3], only.poses[:, :3, 3], atol=1e-4)

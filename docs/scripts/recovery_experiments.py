@@ -7,14 +7,15 @@ Usage:
       searched start (right: |lat| < 0.5 m and |yaw| < 2.5°), and how many of the seeds are right
   python docs/scripts/recovery_experiments.py check --drive DIR [--lane-weight 1] [--strikes 3]
       [--jump FRAME,DX,DY] [--cache DIR] [--init-sigma M DEG] [--seeds 1] [--no-check]
-      [--start-shifts S,S,... | none] [--frames-of-check N]
+      [--start-shifts S,S,... | none] [--start-lateral D,D | none] [--frames-of-check N]
       the whole drive with the lane check on: re-initialisations, MAE / max |lat|; the shipped
       network's cached outputs with --cache (see backend_equivalence.py), else the oracle;
       --init-sigma also starts from a perturbed fix (search_start) and prints from when on the
       lateral error stays < 0.3 m, and the MAE lat after 10 s beside a start from the truth;
       --no-align starts the pose graph at the prior itself (no alignment with the first images)
       --start-shifts -4,-2,0,2,4 (or none) sets the start's hypotheses along the road (default:
-      localize's, -4 ... +4 m in 1 m steps); --frames-of-check N runs the first N frames only
+      localize's, -4 ... +4 m in 1 m steps), --start-lateral -3.5,3.5 (or none) those a lane to
+      either side; --frames-of-check N runs the first N frames only
   python docs/scripts/recovery_experiments.py lon-hypotheses --drive DIR --cache DIR --frames 200
       [--seeds 4] [--shifts -4,-2,0,2,4]
       the searched 3 m / 10° start moved along the road by each shift, each run through the first
@@ -81,6 +82,9 @@ def check(args, seq, hd, index) -> None:
     if args.start_shifts is not None:
         hyp = None if args.start_shifts == "none" else dataclasses.replace(
             hyp, shifts_m=tuple(float(v) for v in args.start_shifts.split(",")))
+    if args.start_lateral is not None and hyp is not None:
+        hyp = dataclasses.replace(hyp, lateral_m=() if args.start_lateral == "none" else
+                                  tuple(float(v) for v in args.start_lateral.split(",")))
     rec = RecoveryConfig(lane_weight=args.lane_weight, strikes=args.strikes, hypotheses=hyp,
                          check_every=0 if args.no_check else RecoveryConfig.check_every)
     if args.frames_of_check:
@@ -112,8 +116,8 @@ def check(args, seq, hd, index) -> None:
                      f" 10 s {lat[rest].mean():.3f} m (from the truth {lat_ref[rest].mean():.3f} m)")
             h = run.start_hypotheses
             if h is not None:
-                line += (f"; kept {h['kept_m']:+g} m, decided at frame {h['decided_frame']}"
-                         + (f" ({', '.join(f'{s:+g}' for s in h['undecided_m'])} m undecided)" if h["undecided_m"] else ""))
+                line += (f"; kept {h['kept']}, decided at frame {h['decided_frame']}"
+                         + (f" ({'; '.join(h['undecided'])} undecided)" if h["undecided"] else ""))
         print(line, flush=True)
 
 
@@ -167,6 +171,8 @@ def main() -> None:
     ap.add_argument("--no-align", action="store_true", help="check: the pose graph starts at the prior itself")
     ap.add_argument("--start-shifts", default=None,
                     help="check: the start hypotheses along the road, e.g. -4,-2,0,2,4, or none (default: localize's)")
+    ap.add_argument("--start-lateral", default=None,
+                    help="check: the start hypotheses across the road, e.g. -3.5,3.5, or none (default: localize's)")
     ap.add_argument("--frames-of-check", type=int, default=None, help="check: only the first N frames of the drive")
     ap.add_argument("--shifts", type=lambda v: [float(x) for x in v.split(",")], default=[-4.0, -2.0, 0.0, 2.0, 4.0])
     args = ap.parse_args()

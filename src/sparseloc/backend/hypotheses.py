@@ -1,10 +1,11 @@
-"""Several first poses along the road, each with its own pose graph, until the images choose.
+"""Several first poses along and across the road, each with its own pose graph, until the images choose.
 
 A GNSS-grade start found again by the global search (:func:`~sparseloc.backend.start.searched_start`)
 is right across the road but can be metres off along it where the first seconds show no light
 and no corner; the pose graph then puts that error into the odometry scale at the first turn and
-turns it into a lateral one. :class:`StartHypotheses` runs the searched start moved along the
-road by each of a few shifts side by side, scores every hypothesis's pose on each image
+turns it into a lateral one; and it can be a lane over where the first images' lanes look alike.
+:class:`StartHypotheses` runs the searched start moved by each of a few offsets (along the road,
+and a lane to either side) side by side, scores every hypothesis's pose on each image
 (:func:`image_fit`, summed), and drops those that fall behind the best by more than a margin,
 until one is left or time is up (docs/backend.md, "Recovery").
 
@@ -30,25 +31,44 @@ from .search import FINE_SIGMA_PX, candidate_points, lane_term, objective, occlu
 
 @dataclass(frozen=True)
 class HypothesesConfig:
-    """``shifts_m``: the start moved this far along the road (forward +), one pose graph each.
+    """``shifts_m``: the start moved this far along the road (forward +), one pose graph each;
+    ``lateral_m`` (left +, about a lane width) each at the shifts ``lateral_along_m`` too.
     A hypothesis is dropped when its summed fit exceeds the best's by ``margin`` (in units of
     :func:`image_fit`; on tuning drive 12 the hypotheses that lose the lane at the first turn
     fall that far behind within it); after ``max_s`` seconds the best is kept. ``fit_cap``: one
     image's fit is at most this (also a pose that sees too few border points). ``lane_weight``:
-    the ego-lane term in the fit. Steps of 1 m against 2 m: docs/backend.md, "Recovery"."""
+    the ego-lane term in the fit. Steps of 1 m against 2 m, and the lanes aside: docs/backend.md,
+    "Recovery"."""
 
     shifts_m: tuple[float, ...] = (-4.0, -3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0, 4.0)
+    lateral_m: tuple[float, ...] = (-3.5, 3.5)
+    lateral_along_m: tuple[float, ...] = (-2.0, 0.0, 2.0)
     margin: float = 100.0
     max_s: float = 60.0
     fit_cap: float = 30.0
     lane_weight: float = 1.0
 
 
-def shifted_along(T_world_vehicle: np.ndarray, shifts_m) -> np.ndarray:
-    """(S,4,4) the pose moved ``shifts_m`` (S,) m along its own forward axis."""
-    s = np.asarray(shifts_m, dtype=float).reshape(-1)
-    xyz = np.stack([s, np.zeros_like(s), np.zeros_like(s)], axis=1)
-    return np.asarray(T_world_vehicle, float)[None] @ matrices_from_xyz_ypr(xyz, np.zeros((len(s), 3)))
+Offset = tuple[float, float]   # (along, across) m in the start pose's frame: forward +, left +
+
+
+def offsets(config: HypothesesConfig) -> list[Offset]:
+    """The hypotheses' offsets: each shift along the road, then each lateral offset at each of
+    its shifts."""
+    return ([(float(s), 0.0) for s in config.shifts_m]
+            + [(float(a), float(d)) for d in config.lateral_m for a in config.lateral_along_m])
+
+
+def label(o: Offset) -> str:
+    """``+2 m`` along the road, ``+2 m, -3.5 m across`` beside it."""
+    return f"{o[0]:+g} m" if o[1] == 0 else f"{o[0]:+g} m, {o[1]:+g} m across"
+
+
+def offset_poses(T_world_vehicle: np.ndarray, offsets_m) -> np.ndarray:
+    """(S,4,4) the pose moved by each (along, across) of ``offsets_m`` (S,2) m in its own frame."""
+    o = np.asarray(offsets_m, dtype=float).reshape(-1, 2)
+    xyz = np.concatenate([o, np.zeros((len(o), 1))], axis=1)
+    return np.asarray(T_world_vehicle, float)[None] @ matrices_from_xyz_ypr(xyz, np.zeros((len(o), 3)))
 
 
 def image_fit(index: MapIndex, camera, perception: PerceptionOutput, T_world_vehicle: np.ndarray,
@@ -75,33 +95,34 @@ class StartHypotheses:
     (frame, reason)}; ``history``: {shift: [(PoseEstimate, scale, yaw bias) of each frame]}
     while it was live (the kept one's is its whole pose graph's since the start)."""
 
-    localizers: dict[float, Localizer]
+    localizers: dict[Offset, Localizer]
     index: MapIndex
     config: HypothesesConfig
     t_start: float
-    fit: dict[float, float] = field(default_factory=dict)
-    history: dict[float, list] = field(default_factory=dict)
-    dropped: dict[float, tuple[int, str]] = field(default_factory=dict)
+    fit: dict[Offset, float] = field(default_factory=dict)
+    history: dict[Offset, list] = field(default_factory=dict)
+    dropped: dict[Offset, tuple[int, str]] = field(default_factory=dict)
     frames: int = 0
 
     @classmethod
     def start(cls, make_localizer, index: MapIndex, timestamp: float, T_start: np.ndarray,
               sigma: np.ndarray, config: HypothesesConfig = HypothesesConfig()) -> StartHypotheses:
-        """One localizer (``make_localizer()``) per shift of ``T_start``, each initialised with
-        ``sigma``."""
+        """One localizer (``make_localizer()``) per offset of ``T_start`` (:func:`offsets`), each
+        initialised with ``sigma``."""
         locs = {}
-        for s, T in zip(config.shifts_m, shifted_along(T_start, config.shifts_m)):
-            locs[float(s)] = loc = make_localizer()
+        offs = offsets(config)
+        for o, T in zip(offs, offset_poses(T_start, offs)):
+            locs[o] = loc = make_localizer()
             loc.initialize(timestamp, T, sigma)
         return cls(locs, index, config, float(timestamp), {s: 0.0 for s in locs})
 
     @property
-    def live(self) -> list[float]:
+    def live(self) -> list[Offset]:
         return [s for s in self.localizers if s not in self.dropped]
 
     @property
-    def best(self) -> float:
-        return min(self.live, key=lambda s: (self.fit[s], abs(s)))
+    def best(self) -> Offset:
+        return min(self.live, key=lambda s: (self.fit[s], abs(s[1]), abs(s[0])))
 
     @property
     def resolved(self) -> bool:
@@ -142,21 +163,23 @@ class StartHypotheses:
         for s in live:
             gap = self.fit[s] - self.fit[best]
             if gap > self.config.margin:
-                self.dropped[s] = (k, f"fits {gap:.0f} worse than {best:+g} m")
+                self.dropped[s] = (k, f"fits {gap:.0f} worse than {label(best)}")
         if timestamp - self.t_start >= self.config.max_s:
             for s in self.live:
                 if s != best:
-                    self.dropped[s] = (k, f"{self.config.max_s:.0f} s passed; {best:+g} m fits best")
+                    self.dropped[s] = (k, f"{self.config.max_s:.0f} s passed; {label(best)} fits best")
         return est[best]
 
     def summary(self) -> dict:
-        """What metrics.json records: the shifts, the one kept (the best so far while others are
-        live: ``undecided_m``, ``decided_frame`` None), and when and why each other was dropped."""
+        """What metrics.json records: the offsets [along, across] m, the one kept (the best so far
+        while others are live: ``undecided``, ``decided_frame`` None), and when and why each other
+        was dropped (keys: :func:`label`)."""
         decided = max((k for k, _ in self.dropped.values()), default=None) if self.resolved else None
-        return {"shifts_m": list(self.localizers), "kept_m": self.best, "decided_frame": decided,
-                "undecided_m": [s for s in self.live if s != self.best],
-                "fit": {f"{s:+g}": round(v, 1) for s, v in self.fit.items()},
-                "dropped": {f"{s:+g}": {"frame": k, "reason": r} for s, (k, r) in sorted(self.dropped.items())}}
+        return {"offsets_m": [list(o) for o in self.localizers], "kept": label(self.best),
+                "kept_m": list(self.best), "decided_frame": decided,
+                "undecided": [label(s) for s in self.live if s != self.best],
+                "fit": {label(s): round(v, 1) for s, v in self.fit.items()},
+                "dropped": {label(s): {"frame": k, "reason": r} for s, (k, r) in sorted(self.dropped.items())}}
 
 
-__all__ = ["HypothesesConfig", "StartHypotheses", "image_fit", "shifted_along"]
+__all__ = ["HypothesesConfig", "Offset", "StartHypotheses", "image_fit", "label", "offset_poses", "offsets"]

@@ -233,9 +233,9 @@ def perception_source(oracle: bool, checkpoint: str | None) -> str:
 @click.option("--init-sigma", nargs=2, type=float, default=None, metavar="M DEG",
               help="Start from a GNSS-grade fix: the first pose perturbed by M m (lon, lat) and DEG deg "
                    "(yaw) standard deviations, found again by the global search; that start moved "
-                   "-4 ... +4 m along the road (1 m steps), each with its own pose graph until the "
-                   "images choose one (metrics.json: start_hypotheses; the poses before the choice "
-                   "are those of the kept one).")
+                   "-4 ... +4 m along the road (1 m steps) and a lane to either side, each with its "
+                   "own pose graph until the images choose one (metrics.json: start_hypotheses; the "
+                   "poses before the choice are those of the kept one).")
 @click.option("--lane-check", is_flag=True,
               help="Check for a lost lane (every 5 frames a wide single-image search on the lane borders "
                    "and the network's own-lane class; three agreeing disagreements in a row re-initialise "
@@ -260,7 +260,7 @@ def localize_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, backen
     max_lat; frames_without_map: frames whose perception added no map factor;
     rejected_lights: light associations refused by the innovation gate; reinitialisations:
     frame, time and reason of each re-initialisation by the lost-lane check; with --init-sigma,
-    start_hypotheses: the shifts tried, the one kept, when and why the others were dropped)
+    start_hypotheses: the offsets tried, the one kept, when and why the others were dropped)
     and OUT/errors.png.
     A sequence without odometry gets it emulated from its ground-truth poses with the
     simulator's motion model.
@@ -304,7 +304,7 @@ def localize_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, backen
     if res.start_hypotheses is not None:
         h = res.start_hypotheses
         when = "" if h["decided_frame"] is None else f" (decided at frame {h['decided_frame']})"
-        click.echo(f"start: the search's pose moved {h['kept_m']:+g} m along the road fitted the images best{when}",
+        click.echo(f"start: the search's pose moved {h['kept']} (along the road) fitted the images best{when}",
                    err=True)
     if res.frames_without_map:
         click.echo(f"{res.frames_without_map} of {len(res.timestamps)} frames added no map factor", err=True)
