@@ -174,14 +174,14 @@ def test_a_searched_start_off_the_map_falls_back_to_the_fix_or_is_refused(drive,
 def test_the_ego_lane_term_picks_the_start_the_borders_cannot(drive, seed):
     """Seeds where the searched start on the lane borders alone lands a lane over (3.2 m, the yaw
     right: the two lanes' borders look alike) and the ego-lane term (P(direct) on the pose's own
-    lane) finds the true one."""
+    lane) finds the true one (the searched start itself: no start hypotheses)."""
     seq, hd, index = drive
     seq = _head(seq, 15)
     lat = {}
     for w in (0.0, 1.0):
         run = localize_sequence(seq, hd, OraclePerception(seq, index, seed=seed), LocalizerConfig(), seed=seed,
                                 progress=False, init_noise=gnss_noise(3.0, 10.0), search_start=True,
-                                recovery=RecoveryConfig(check_every=0, lane_weight=w))
+                                recovery=RecoveryConfig(check_every=0, lane_weight=w, hypotheses=None))
         lat[w] = float(np.ravel(pose_error(seq.T_world_vehicle[:1], run.poses[:1]).lat)[0])
     assert abs(lat[0.0]) > 2.5 and abs(lat[1.0]) < 0.5, lat
 
