@@ -91,9 +91,9 @@ def image_fit(index: MapIndex, camera, perception: PerceptionOutput, T_world_veh
 @dataclass
 class StartHypotheses:
     """The hypotheses of one run; ``step`` like :meth:`Localizer.step`, returning the estimate
-    of the best-fitting live hypothesis. ``fit``: {shift: summed fit}; ``dropped``: {shift:
-    (frame, reason)}; ``history``: {shift: [(PoseEstimate, scale, yaw bias) of each frame]}
-    while it was live (the kept one's is its whole pose graph's since the start)."""
+    of the best-fitting live hypothesis. ``fit``: {offset: summed fit}; ``dropped``: {offset:
+    (frame, reason)}; ``history``: {offset: [(PoseEstimate, scale, yaw bias) of each frame]}
+    while two or more were live (the kept one's is then its whole pose graph's since the start)."""
 
     localizers: dict[Offset, Localizer]
     index: MapIndex
@@ -143,6 +143,9 @@ class StartHypotheses:
 
     def step(self, timestamp: float, perception: PerceptionOutput | None, odometry, odometry_sigma=None
              ) -> PoseEstimate:
+        """Every live hypothesis's pose graph one frame on; its pose scored on the image; those
+        ``margin`` behind the best (all but the best after ``max_s``) dropped. Returns the best's
+        estimate."""
         live = self.live
         est = {s: self.localizers[s].step(timestamp, perception, odometry, odometry_sigma) for s in live}
         k = self.frames
