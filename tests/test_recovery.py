@@ -194,12 +194,12 @@ def test_offset_poses_move_the_pose_in_its_own_frame():
         np.testing.assert_allclose(Ts[:3, 3], T[:3, 3] + a * T[:3, 0] + d * T[:3, 1], atol=1e-12)   # x ahead, y left
     assert offsets(HypothesesConfig(shifts_m=(-1.0, 1.0), lateral_m=(3.5,), lateral_along_m=(0.0,))) == [
         (-1.0, 0.0), (1.0, 0.0), (0.0, 3.5)]
-    assert label((2.0, 0.0)) == "+2 m" and label((0.0, -3.5)) == "+0 m, -3.5 m across"
+    assert label((2.0, 0.0)) == "+2 m along" and label((0.0, -3.5)) == "+0 m along, -3.5 m across"
 
 
 @pytest.mark.parametrize("off,config,truth", [
-    ((4.0, 0.0), HypothesesConfig(shifts_m=(-4.0, 0.0, 4.0), lateral_m=()), "-4 m"),
-    ((0.0, 3.5), HypothesesConfig(shifts_m=(0.0,), lateral_m=(-3.5,), lateral_along_m=(0.0,)), "+0 m, -3.5 m across"),
+    ((4.0, 0.0), HypothesesConfig(shifts_m=(-4.0, 0.0, 4.0), lateral_m=()), "-4 m along"),
+    ((0.0, 3.5), HypothesesConfig(shifts_m=(0.0,), lateral_m=(-3.5,), lateral_along_m=(0.0,)), "+0 m along, -3.5 m across"),
 ])
 def test_start_hypotheses_keep_the_one_the_images_fit(drive, off, config, truth):
     """The first pose 4 m ahead of the truth, or 3.5 m to its left (a lane over): one pose graph
@@ -264,7 +264,7 @@ def test_localize_init_sigma_writes_the_kept_hypothesis_pose_graph_from_the_firs
     assert h["dropped"] and set(h["dropped"]) | set(h["undecided"]) == others
     assert all("worse than" in d["reason"] for d in h["dropped"].values())
     assert (h["decided_frame"] is None) == bool(h["undecided"])
-    assert f"moved {h['kept']} (along the road)" in r.output
+    assert f"moved {h['kept']} fitted the images best" in r.output
     _, poses = read_tum(tmp_path / "run" / "trajectory.tum")
     n = 120        # the pose graph is causal: the first frames alone give the same poses
     along, across = h["kept_m"]

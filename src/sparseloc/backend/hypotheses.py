@@ -60,8 +60,8 @@ def offsets(config: HypothesesConfig) -> list[Offset]:
 
 
 def label(o: Offset) -> str:
-    """``+2 m`` along the road, ``+2 m, -3.5 m across`` beside it."""
-    return f"{o[0]:+g} m" if o[1] == 0 else f"{o[0]:+g} m, {o[1]:+g} m across"
+    """``+2 m along`` the road, ``+2 m along, -3.5 m across`` beside it."""
+    return f"{o[0]:+g} m along" + ("" if o[1] == 0 else f", {o[1]:+g} m across")
 
 
 def offset_poses(T_world_vehicle: np.ndarray, offsets_m) -> np.ndarray:

@@ -304,7 +304,7 @@ def localize_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, backen
     if res.start_hypotheses is not None:
         h = res.start_hypotheses
         when = "" if h["decided_frame"] is None else f" (decided at frame {h['decided_frame']})"
-        click.echo(f"start: the search's pose moved {h['kept']} (along the road) fitted the images best{when}",
+        click.echo(f"start: the searched pose moved {h['kept']} fitted the images best{when}",
                    err=True)
     if res.frames_without_map:
         click.echo(f"{res.frames_without_map} of {len(res.timestamps)} frames added no map factor", err=True)
