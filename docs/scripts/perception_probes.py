@@ -6,6 +6,8 @@
       # the ENCE and its floor over 5-20 σ bins of equal count and of equal width, shipped and raw
   python docs/scripts/perception_probes.py tuning d11 d12 --checkpoint CKPT [--starts 0 1]
       # the D+ and D pose graphs with a network on the tuning drives, several starts each
+  python docs/scripts/perception_probes.py confusion DATA [--checkpoint CKPT]
+      # drivable-area confusion (label x arg-max), near label edges (< 3 px) and away from them
 
 DATA: `sparseloc simulate perception --out DATA --images 2000 --seed 5 --images-per-city 50`.
 Each variant trains the `cpu` preset (ImageNet-pretrained Lite0) at 320x180 on the first
@@ -158,6 +160,40 @@ def ence_bins(args) -> None:
                       flush=True)
 
 
+def confusion(args) -> None:
+    """The val split's drivable-area confusion matrix (rows: label, columns: the network's
+    arg-max; direct, alternative, background) and the IoU per class, over all pixels and split
+    by the distance to the nearest label edge (< 3 px / ≥ 3 px): where the classes are confused."""
+    import numpy as np
+    from scipy import ndimage
+
+    from sparseloc.perception import DEFAULT_CHECKPOINT
+    from sparseloc.perception.data import BddPerceptionDataset
+    from sparseloc.perception.inference import Perception
+
+    net = Perception.from_checkpoint(args.checkpoint or DEFAULT_CHECKPOINT)
+    ds = BddPerceptionDataset(args.data, "val", net.input_hw, augment=False)
+    K = 3
+    parts = {"all": np.zeros((K, K), np.int64), "edge<3px": np.zeros((K, K), np.int64),
+             "edge>=3px": np.zeros((K, K), np.int64)}
+    for i in range(len(ds)):
+        image, target = ds[i]
+        lab = target["drivable"].numpy()
+        pred = net.predict(image[None])[0].labels
+        edge = np.zeros(lab.shape, bool)
+        edge[:, 1:] |= lab[:, 1:] != lab[:, :-1]
+        edge[1:, :] |= lab[1:, :] != lab[:-1, :]
+        near = ndimage.distance_transform_edt(~edge) < 3
+        for name, m in (("all", lab < K), ("edge<3px", near & (lab < K)), ("edge>=3px", ~near & (lab < K))):
+            parts[name] += np.bincount(lab[m] * K + pred[m], minlength=K * K).reshape(K, K)
+    for name, c in parts.items():
+        iou = [c[k, k] / max(1, c[k].sum() + c[:, k].sum() - c[k, k]) for k in range(K)]
+        print(f"{name}: {c.sum()} px, IoU direct {iou[0]:.3f} alternative {iou[1]:.3f} background {iou[2]:.3f}"
+              f" (mIoU {np.mean(iou[:2]):.3f}); confusion (rows label, columns arg-max), % of the pixels:")
+        for k, row in zip(("direct", "alternative", "background"), c):
+            print(f"  {k:12s}" + "".join(f"{100 * v / c.sum():8.2f}" for v in row))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -176,6 +212,10 @@ def main() -> None:
     b.add_argument("data")
     b.add_argument("--checkpoint", default=None)
     b.add_argument("--threads", type=int, default=2)
+    c = sub.add_parser("confusion")
+    c.add_argument("data")
+    c.add_argument("--checkpoint", default=None)
+    c.add_argument("--threads", type=int, default=2)
     t = sub.add_parser("tuning")
     t.add_argument("drives", nargs="+")
     t.add_argument("--checkpoint", required=True)
@@ -184,7 +224,8 @@ def main() -> None:
     args = ap.parse_args()
     set_threads(args.threads)
     torch.manual_seed(0)
-    {"evidence": evidence, "tuning": tuning, "roi-scores": roi_scores, "ence-bins": ence_bins}[args.cmd](args)
+    {"evidence": evidence, "tuning": tuning, "roi-scores": roi_scores, "ence-bins": ence_bins,
+     "confusion": confusion}[args.cmd](args)
 
 
 if __name__ == "__main__":
