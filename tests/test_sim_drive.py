@@ -59,30 +59,6 @@ def test_route_turns_and_changes_lanes(world):
     assert changes
     for k in range(0, len(d), 7):
         assert int(d.lanelet[k]) in d.direct[k]
-    # the direct label does not tell the route's choices: at a junction it holds every branch
-    # (the one taken alone once the car is in it); a lane change's target is alternative until
-    # the car has crossed into it
-    for k in range(len(d)):
-        chain = d.direct[k]
-        assert chain[0] == int(d.lanelet[k])
-        n = 1
-        while n < len(chain) and g.successors(chain[n - 1]) == (chain[n],):
-            n += 1
-        if n < len(chain):                             # the rest: one junction's branches, all of them
-            assert set(chain[n:]) == set(g.successors(chain[n - 1])) - set(chain[:n])
-    junctions = lane_changes = 0
-    for k in np.flatnonzero(d.lanelet[1:] != d.lanelet[:-1]):
-        a, b = int(d.lanelet[k]), int(d.lanelet[k + 1])
-        if b in g.successors(a):
-            if len(g.successors(a)) > 1:
-                junctions += 1
-                assert set(g.successors(a)) <= set(d.direct[k])   # every branch, ahead of time
-                assert not set(g.successors(a)) - {b} & set(d.direct[k + 1])   # then the one taken
-        else:
-            lane_changes += 1
-            assert all(b not in d.direct[j] for j in range(max(0, k - 20), k + 1))   # the last 4 s
-            assert b in d.direct[k + 1]
-    assert junctions and lane_changes
 
 
 def test_pose_follows_the_road_surface(world, drive):

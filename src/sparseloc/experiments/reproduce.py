@@ -66,9 +66,8 @@ COMPONENTS = ("lon", "lat", "z", "yaw", "pitch", "roll")
 TABLE2_ROWS = ("D+", "D", "odometry", "oracle")
 HELDOUT_SEED_OFFSET = 1000   # held-out perception set seed = seed + this (training used seed 0)
 HELDOUT_IMAGES_PER_CITY = 50  # the held-out set comes from many cities
-#: version of the perception-set generator (2: light-rich cities and frames; 3: direct drivable
-#: without the route's choices, `sim.drive.direct_lanelets`); part of the cache key
-PERCEPTION_SET_VERSION = 3
+#: version of the perception-set generator (2: light-rich cities and frames); part of the cache key
+PERCEPTION_SET_VERSION = 2
 
 
 @dataclass(frozen=True)

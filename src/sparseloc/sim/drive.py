@@ -50,9 +50,8 @@ class Drive:
         poses: (N,4,4) ``T_world_vehicle`` (origin at the rear axle on the ground).
         speed: (N,) m/s; accel: (N,) m/s² (longitudinal); yaw_rate: (N,) rad/s.
         lanelet: (N,) ego lanelet id.
-        direct: per frame, the lanelets labelled "direct drivable" (:func:`direct_lanelets`:
-            the ego lane, what follows it without a choice and the next junction's branches,
-            within 60 m).
+        direct: per frame, the lanelets labelled "direct drivable" (ego lane and the route
+            ahead within 60 m).
         route: lanelet ids in driving order.
         path: (P,3) the driven path (0.25 m spacing).
         path_lanelet: (P,) lanelet of each path point.
@@ -83,30 +82,6 @@ def _heading(P: np.ndarray) -> np.ndarray:
 def is_street(graph: LaneGraph, lid: int) -> bool:
     ll = graph.map.lanelets[lid]
     return graph.map.lines[ll.left].visible or graph.map.lines[ll.right].visible
-
-
-DIRECT_AHEAD_M = 60.0   # how far ahead of the car the direct drivable label reaches
-
-
-def direct_lanelets(graph: LaneGraph, ahead: list[int]) -> tuple[int, ...]:
-    """The lanelets an image labels "direct drivable": the car's own lanelet (``ahead[0]``), the
-    lanelets that follow it without a choice, and where it branches (a junction) every branch.
-
-    ``ahead``: the route's lanelets from the car's own onward, in driving order. Which branch the
-    route takes is not in the image, so the label holds them all and stops there; the branch
-    taken alone is direct from the frame the car is in it. The target of a lane change ahead
-    (not a successor) ends the chain too and is direct once the car has crossed into it.
-    """
-    out = [int(ahead[0])]
-    for nxt in ahead[1:]:
-        succ = graph.successors(out[-1])
-        if succ == (int(nxt),):
-            out.append(int(nxt))
-            continue
-        if int(nxt) in succ:                 # a junction: all of its branches, then stop
-            out += [b for b in succ if b not in out]
-        break
-    return tuple(out)
 
 
 def plan_route(graph: LaneGraph, length_m: float, rng: np.random.Generator,
@@ -288,9 +263,9 @@ def simulate_drive(world: World, seed: int = 0, config: DriveConfig | None = Non
     lan = own[idx]
     direct = []
     for k in range(len(tf)):
-        hi = np.searchsorted(s, sf[k] + DIRECT_AHEAD_M)
-        ahead = list(dict.fromkeys(int(i) for i in own[idx[k]:hi]))
-        direct.append(direct_lanelets(graph, ahead or [int(lan[k])]))
+        lo, hi = np.searchsorted(s, [sf[k] - 5.0, sf[k] + 60.0])
+        ids = list(dict.fromkeys(int(i) for i in own[lo:hi]))
+        direct.append(tuple(ids) if ids else (int(lan[k]),))
     zpath = world.terrain.height(xy[:, 0], xy[:, 1])
     return Drive(timestamps=cfg.start_time + tf, poses=poses, speed=vf, accel=af,
                  yaw_rate=vf * kf, lanelet=lan, direct=tuple(direct),
