@@ -168,14 +168,13 @@ def confusion(args) -> None:
     from scipy import ndimage
 
     from sparseloc.perception import DEFAULT_CHECKPOINT
-    from sparseloc.perception.data import BddPerceptionDataset
+    from sparseloc.perception.calibration import SegmentationIoU
+    from sparseloc.perception.data import IGNORE_INDEX, BddPerceptionDataset
     from sparseloc.perception.inference import Perception
 
     net = Perception.from_checkpoint(args.checkpoint or DEFAULT_CHECKPOINT)
     ds = BddPerceptionDataset(args.data, "val", net.input_hw, augment=False)
-    K = 3
-    parts = {"all": np.zeros((K, K), np.int64), "edge<3px": np.zeros((K, K), np.int64),
-             "edge>=3px": np.zeros((K, K), np.int64)}
+    parts = {"all": SegmentationIoU(), "edge<3px": SegmentationIoU(), "edge>=3px": SegmentationIoU()}
     for i in range(len(ds)):
         image, target = ds[i]
         lab = target["drivable"].numpy()
@@ -184,12 +183,13 @@ def confusion(args) -> None:
         edge[:, 1:] |= lab[:, 1:] != lab[:, :-1]
         edge[1:, :] |= lab[1:, :] != lab[:-1, :]
         near = ndimage.distance_transform_edt(~edge) < 3
-        for name, m in (("all", lab < K), ("edge<3px", near & (lab < K)), ("edge>=3px", ~near & (lab < K))):
-            parts[name] += np.bincount(lab[m] * K + pred[m], minlength=K * K).reshape(K, K)
-    for name, c in parts.items():
-        iou = [c[k, k] / max(1, c[k].sum() + c[:, k].sum() - c[k, k]) for k in range(K)]
+        parts["all"].update(pred, lab, ignore_index=IGNORE_INDEX)
+        parts["edge<3px"].update(pred, np.where(near, lab, IGNORE_INDEX), ignore_index=IGNORE_INDEX)
+        parts["edge>=3px"].update(pred, np.where(near, IGNORE_INDEX, lab), ignore_index=IGNORE_INDEX)
+    for name, seg in parts.items():
+        c, iou = seg.confusion, seg.iou()
         print(f"{name}: {c.sum()} px, IoU direct {iou[0]:.3f} alternative {iou[1]:.3f} background {iou[2]:.3f}"
-              f" (mIoU {np.mean(iou[:2]):.3f}); confusion (rows label, columns arg-max), % of the pixels:")
+              f" (mIoU {seg.miou():.3f}); confusion (rows label, columns arg-max), % of the pixels:")
         for k, row in zip(("direct", "alternative", "background"), c):
             print(f"  {k:12s}" + "".join(f"{100 * v / c.sum():8.2f}" for v in row))
 
