@@ -243,8 +243,8 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
     too and stands on the road plane, on each of the first ``recovery.init_frames`` images, and
     the candidate of least objective summed over them is kept; the map-overlap
     check then runs from the pose found (failing it, from the fix itself, with a warning; InputError
-    when both fail); ``recovery.hypotheses`` then runs that start at several shifts along the road
-    until the images choose one (:class:`~sparseloc.backend.hypotheses.StartHypotheses`; the
+    when both fail); ``recovery.hypotheses`` then runs that start at several offsets along and
+    across the road until the images choose one (:class:`~sparseloc.backend.hypotheses.StartHypotheses`; the
     frames before the choice are written from the kept one's pose graph, ``start_hypotheses`` in
     the result). ``recovery``: the lost-lane check (:class:`RecoveryConfig`; None: none; it starts
     once the start hypotheses are decided). ``jump``: ``(frame, dx, dy)`` adds a teleport to
