@@ -194,47 +194,72 @@ def test_single_frame_command_refuses_bad_input(drive, args, message):
     assert "Traceback" not in r.output
 
 
-def _ego_lane_cost_one_pose(index, T, camera, direct, ahead=(3.0, 25.0), min_points=3) -> float:
+def _on_pixels_one_pose(P, T, camera, plane, ahead=(3.0, 25.0), max_side=6.0):
+    """``plane``'s values at the (P,2) map points put on the pose's road plane, those in view
+    ``ahead`` m in front and at most ``max_side`` m aside (PinholeCamera.project of world points)."""
+    local = (np.c_[P - T[:2, 3], np.zeros(len(P))]) @ T[:3, :3]       # vehicle-frame x, y
+    X = (T @ np.c_[local[:, 0], local[:, 1], np.zeros(len(P)), np.ones(len(P))].T).T[:, :3]
+    proj = camera.project(X, T)
+    h, w = plane.shape
+    uv = np.round(proj.uv).astype(int)
+    seen = ((local[:, 0] >= ahead[0]) & (local[:, 0] <= ahead[1]) & (np.abs(local[:, 1]) <= max_side)
+            & (proj.depth > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h))
+    return plane[uv[seen, 1], uv[seen, 0]]
+
+
+def _ego_lane_cost_one_pose(index, T, camera, probs, min_points=3) -> float:
     """The same cost for one pose by another route: its lanelet by a scan of every centre point,
-    the points put on the pose's road plane as world points, projected by PinholeCamera.project."""
+    the lanelets continuing it by comparing every lanelet's first centre point with its last
+    (two steps on), the other lanes' points by brute-force distances, each point projected by
+    PinholeCamera.project."""
     points, dirs, half, _ = index.lane_centres
+    ids = index.lane_centre_ids
     heading = T[:2, 0] / np.linalg.norm(T[:2, 0])
     d = np.linalg.norm(points - T[:2, 3], axis=1)
     ok = (dirs @ heading >= np.cos(np.radians(30.0))) & (d <= half + 0.5)
     if not ok.any():
         return 1.0
-    lane = index.lane_centre_ids[np.flatnonzero(ok)[np.argmin(d[ok])]]
-    P = points[index.lane_centre_ids == lane]
-    local = (np.c_[P - T[:2, 3], np.zeros(len(P))]) @ T[:3, :3]       # vehicle-frame x, y
-    X = (T @ np.c_[local[:, 0], local[:, 1], np.zeros(len(P)), np.ones(len(P))].T).T[:, :3]
-    proj = camera.project(X, T)
-    h, w = direct.shape
-    uv = np.round(proj.uv).astype(int)
-    seen = ((local[:, 0] >= ahead[0]) & (local[:, 0] <= ahead[1]) & (proj.depth > 0.1)
-            & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h))
-    if seen.sum() < min_points:
-        return 0.5
-    return float(np.mean(1.0 - direct[uv[seen, 1], uv[seen, 0]]))
+    lane = ids[np.flatnonzero(ok)[np.argmin(d[ok])]]
+    ends = {int(i): (np.flatnonzero(ids == i)[0], np.flatnonzero(ids == i)[-1]) for i in np.unique(ids)}
+    reach = {int(lane)}
+    for _ in range(2):
+        reach |= {b for a in list(reach) for b, (f, _) in ends.items()
+                  if b != a and np.linalg.norm(points[f] - points[ends[a][1]]) <= 1.0
+                  and dirs[f] @ dirs[ends[a][1]] > np.cos(np.pi / 4)}
+    own = _on_pixels_one_pose(points[ids == lane], T, camera, probs[0])
+    cost = float(np.mean(1.0 - own)) if len(own) >= min_points else 0.5
+    mine = points[np.isin(ids, list(reach))]
+    far = np.array([np.min(np.linalg.norm(mine - q, axis=1)) > 2.0 for q in points]) & ~np.isin(ids, list(reach))
+    other = _on_pixels_one_pose(points[far], T, camera, probs[1])
+    return 0.5 * (cost + float(np.mean(1.0 - other))) if len(other) >= min_points else cost
 
 
 def test_ego_lane_cost_tells_the_own_lane_from_the_neighbours(drive):
     """Oracle perception: the true pose's lane centre line lies on "direct" pixels; one lane over
     (3.5 m either side) it does not, and a pose turned round stands in no lane of its heading.
-    The vectorised cost equals a one-pose computation through PinholeCamera.project."""
+    Where the lane beside is one of the same direction (its pose centred in it, its own line
+    straight ahead like the truth's) the lanes beside each pose tell them apart: the truth costs
+    less in most such frames. The vectorised cost equals a one-pose computation through
+    PinholeCamera.project."""
     seq, _, index = drive
     orc = OraclePerception(seq, index, seed=0)
     offsets = matrices_from_xyz_ypr(np.array([[0, 0, 0], [0, 3.5, 0], [0, -3.5, 0], [0, 0, 0]], float),
                                     np.array([[0, 0, 0], [0, 0, 0], [0, 0, 0], [np.pi, 0, 0]]))
     ks = np.linspace(10, len(seq) - 10, 12).round().astype(int)
-    low = better = no_lane = 0
+    low = better = no_lane = same_way = same_way_better = 0
     for k in ks:
         per = orc(int(k), seq.images[k])
         T = seq.T_world_vehicle[k] @ offsets
-        c = ego_lane_cost(index, T, seq.camera, per.probs[0])
-        ref = [_ego_lane_cost_one_pose(index, t, seq.camera, per.probs[0]) for t in T]
+        c = ego_lane_cost(index, T, seq.camera, per.probs)
+        ref = [_ego_lane_cost_one_pose(index, t, seq.camera, per.probs) for t in T]
         np.testing.assert_allclose(c, ref, atol=1e-6)     # P(direct) is float32
-        assert index.lanelets_at(T[:1])[0] >= 0
+        lanes = index.lanelets_at(T)
+        assert lanes[0] >= 0
         low += c[0] < 0.3
         better += c[0] + 0.2 < min(c[1], c[2])
         no_lane += c[3] == 1.0
+        for j in (1, 2):
+            same_way += lanes[j] >= 0
+            same_way_better += bool(lanes[j] >= 0 and c[0] + 0.02 < c[j])
     assert low >= 8 and better >= 4 and no_lane >= 9, (low, better, no_lane)
+    assert same_way >= 6 and same_way_better >= 2 * same_way / 3, (same_way, same_way_better)

@@ -128,10 +128,13 @@ def test_a_gnss_grade_start_is_found_by_the_search(drive):
         assert abs(pose_error(seq.T_world_vehicle[0], local).lat) > 1.0
 
 
-def test_a_confident_image_of_the_wrong_lane_does_not_decide_the_gnss_grade_start(drive):
-    """The first image as seen from 3.5 m to the left (one lane over; the rest of the drive as it
-    is), a 3 m / 10° fix: the search on it alone is confident and 3 m off (measured -3.03 m); the
-    searched start compares all five images' candidates on all five and starts right (-0.04 m)."""
+def test_markings_seen_from_the_lane_beside_do_not_move_the_gnss_grade_start(drive):
+    """The first image's lane markings as seen from 3.5 m to the left (one lane over; its classes
+    and the rest of the drive as they are), a 3 m / 10° fix. The markings fall on the true lane's
+    centre line, where the ego-lane term once read its whole evidence: the search on that image
+    alone went 3 m off (measured -3.03 m). The term now also reads the lanes beside each pose;
+    the search on that image alone (measured -0.15 m) and the searched start (all five images
+    compared) keep the true lane."""
     seq, _, index = drive
     seed, cfg, noise = 0, LocalizerConfig(), gnss_noise(3.0, 10.0)
     aside = seq.T_world_vehicle.copy()
@@ -143,7 +146,7 @@ def test_a_confident_image_of_the_wrong_lane_does_not_decide_the_gnss_grade_star
     step_of = {round(float(t), 6): i for i, t in enumerate(odo.t_to)}
     alone = global_search(index, seq.camera, bad, T0, noise, cfg, SearchConfig(lane_weight=1.0, search_lon=True),
                           ground=True)
-    assert alone.confident and abs(pose_error(seq.T_world_vehicle[0], alone.T_world_vehicle).lat) > 2.5
+    assert abs(pose_error(seq.T_world_vehicle[0], alone.T_world_vehicle).lat) < 0.5
     start, _ = searched_start(index, seq, cfg, bad, T0, noise, odo, step_of, 5, lambda k: orc(k, seq.images[k]), 1.0)
     e = pose_error(seq.T_world_vehicle[0], start)
     assert abs(e.lat) < 0.3 and abs(np.degrees(e.yaw)) < 1.0, e

@@ -9,7 +9,7 @@ change; exits 1 when any is above ``--tolerance``). Run the reference version by
 ``src`` first on ``PYTHONPATH``.
 
     python docs/scripts/backend_equivalence.py --drives /work/data/d11 /work/data/d12 \
-        --cache /tmp/percache --out new.json [--compare ref.json]
+        --cache /tmp/percache --out new.json [--compare ref.json] [--checkpoint C]
 """
 
 from __future__ import annotations
@@ -35,25 +35,26 @@ DET_FIELDS = ("boxes", "var_aleatoric", "var_epistemic", "scores")
 
 
 class CachedPerception:
-    """The shipped network's outputs of one drive, computed on first use and kept as float16
-    arrays (probabilities and uncertainty, (N,4,H,W)) and a JSON file of the detections."""
+    """A network's outputs of one drive (the shipped one's, or ``checkpoint``'s), computed on
+    first use and kept as float16 arrays (probabilities and uncertainty, (N,4,H,W)) and a JSON
+    file of the detections. A cache is one network's: give each checkpoint its own directory."""
 
-    def __init__(self, seq, cache: Path):
+    def __init__(self, seq, cache: Path, checkpoint: Path | None = None):
         cache.mkdir(parents=True, exist_ok=True)
         maps, dets = cache / "maps.npy", cache / "detections.json"
         if not dets.is_file():
-            self._fill(seq, maps, dets)
+            self._fill(seq, maps, dets, checkpoint)
         self.maps = np.load(maps, mmap_mode="r")
         self.dets = json.loads(dets.read_text())
 
     @staticmethod
-    def _fill(seq, maps: Path, dets: Path) -> None:
+    def _fill(seq, maps: Path, dets: Path, checkpoint: Path | None) -> None:
         from tqdm import tqdm
 
         from sparseloc.perception import DEFAULT_CHECKPOINT
         from sparseloc.perception.inference import Perception
 
-        net = Perception.from_checkpoint(DEFAULT_CHECKPOINT)
+        net = Perception.from_checkpoint(checkpoint or DEFAULT_CHECKPOINT)
         h, w = seq.camera.height, seq.camera.width
         arr = np.lib.format.open_memmap(maps.with_suffix(".part.npy"), "w+", np.float16, (len(seq), 4, h, w))
         out = []
@@ -80,7 +81,7 @@ def changed(obj, changes: dict):
                                        for k, v in changes.items()})
 
 
-def drive_mae(drive: Path, cache: Path, changes: dict, seed: int = 0) -> dict:
+def drive_mae(drive: Path, cache: Path, changes: dict, seed: int = 0, checkpoint: Path | None = None) -> dict:
     seq = read_lyft_sequence(drive)
     hd, _ = read_map(seq.map_path, None, seq.map_origin)
     index = MapIndex(hd)
@@ -88,7 +89,7 @@ def drive_mae(drive: Path, cache: Path, changes: dict, seed: int = 0) -> dict:
                "d": changed(LocalizerConfig.default(costmap="d"), changes)}
     out = {}
     for source in ("network", "oracle"):
-        per = (CachedPerception(seq, cache / drive.name) if source == "network"
+        per = (CachedPerception(seq, cache / drive.name, checkpoint) if source == "network"
                else OraclePerception(seq, oracle_index(seq, index), seed=0))
         t = time.perf_counter()
         res = localize_sequence_multi(seq, hd, per, configs, seed=seed, index=index)
@@ -111,9 +112,11 @@ def main() -> None:
                     help="LocalizerConfig fields to change (VALUE as JSON; an object sets fields of a nested "
                          "config), e.g. relinearize_threshold=0.01 or 'costmap_config={\"ridge_width\": 16}'")
     ap.add_argument("--seed", type=int, default=0, help="seed of the initial-pose noise (default 0)")
+    ap.add_argument("--checkpoint", type=Path, default=None,
+                    help="the network whose outputs fill an empty --cache (default: the shipped cpu.pt)")
     args = ap.parse_args()
     changes = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
-    res = {d.name: drive_mae(d, args.cache, changes, args.seed) for d in args.drives}
+    res = {d.name: drive_mae(d, args.cache, changes, args.seed, args.checkpoint) for d in args.drives}
     args.out.write_text(json.dumps(res, indent=2))
     if args.compare is None:
         return

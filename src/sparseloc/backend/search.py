@@ -36,6 +36,7 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..costmap import build_costmap
 from ..geometry import (
@@ -250,39 +251,75 @@ def visible_cost(points: np.ndarray, T_world_vehicle: np.ndarray, camera: Pinhol
         return np.where(n > 0, total / np.maximum(n, 1), np.nan), n
 
 
-def ego_lane_cost(index: MapIndex, T_world_vehicle: np.ndarray, camera: PinholeCamera, direct: np.ndarray,
-                  ahead: tuple[float, float] = (3.0, 25.0), min_points: int = 3) -> np.ndarray:
-    """(H,) how little the image calls each pose's own lane "direct drivable": the mean of
-    1 − P(direct) at the pixels of its lanelet's centre line (:meth:`MapIndex.lanelets_at`) ``ahead`` m in
-    front of it, points on the pose's road plane (height 0 in its frame). A pose one lane over
-    puts that line on pixels the network calls alternative, where lane borders alike cannot
-    tell the lanes apart. 0.5 (undecided) where fewer than ``min_points`` points are in view; 1
-    where the pose stands in no lanelet heading its way (off the road, or against the traffic).
+def _lanes_ahead(index: MapIndex, lane: int, depth: int = 2) -> set[int]:
+    """``lane`` and the lanelets that continue it, ``depth`` steps on (:attr:`MapIndex.lane_successors`)."""
+    out, frontier = {lane}, {lane}
+    for _ in range(depth):
+        frontier = {b for a in frontier for b in index.lane_successors[a]} - out
+        out |= frontier
+    return out
 
-    ``direct``: (h,w) P(direct) of the image (``PerceptionOutput.probs[0]``).
+
+def _mean_on_pixels(P: np.ndarray, T: np.ndarray, camera: PinholeCamera, plane: np.ndarray,
+                    ahead: tuple[float, float], max_side: float) -> tuple[np.ndarray, np.ndarray]:
+    """Mean of ``plane`` (h,w) at the pixels of the (P,2) map points put on each pose's road
+    plane (height 0 in its frame; T (S,4,4)), those ``ahead`` m in front and at most ``max_side``
+    m aside; and their number (S,)."""
+    R_cv, t_cv = camera.camera_from_vehicle
+    h, w = plane.shape
+    rel = P[None] - T[:, None, :2, 3]                                      # (S,P,2)
+    pv = np.einsum("spc,scd->spd", np.concatenate([rel, np.zeros(rel.shape[:2] + (1,))], axis=2),
+                   T[:, :3, :3])                                          # world offsets in the vehicle frame
+    pv[..., 2] = 0.0                                                       # on the pose's road plane
+    uv, z = _pixels(pv @ R_cv.T + t_cv, camera.K)
+    ui, vi = np.round(uv[..., 0]).astype(np.int64), np.round(uv[..., 1]).astype(np.int64)
+    seen = ((pv[..., 0] >= ahead[0]) & (pv[..., 0] <= ahead[1]) & (np.abs(pv[..., 1]) <= max_side) & (z > 0.1)
+            & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h))
+    v = plane[np.clip(vi, 0, h - 1), np.clip(ui, 0, w - 1)]
+    n = seen.sum(axis=1)
+    return np.sum(np.where(seen, v, 0.0), axis=1) / np.maximum(n, 1), n
+
+
+def ego_lane_cost(index: MapIndex, T_world_vehicle: np.ndarray, camera: PinholeCamera, probs: np.ndarray,
+                  ahead: tuple[float, float] = (3.0, 25.0), min_points: int = 3, max_side: float = 6.0
+                  ) -> np.ndarray:
+    """(H,) how badly the image's drivable classes fit the lanes each pose puts around it, 0–1.
+
+    Its own lanelet (:meth:`MapIndex.lanelets_at`) should be "direct drivable": the mean of
+    1 − P(direct) at the pixels of its centre line; every other lanelet in view "alternative":
+    the mean of 1 − P(alternative) on their centre lines, leaving out the lanelets that continue
+    its own (a junction's branches: which of them is direct depends on the label) and their
+    points that lie within 2 m of those. The cost is the mean of the two (the first alone where
+    fewer than ``min_points`` points of other lanes are in view; 0.5 for the first where its own
+    line shows fewer). Points are put on the pose's road plane (height 0 in its frame), ``ahead``
+    m in front and at most ``max_side`` m aside. Every pose centred in a lane sees its own line
+    straight ahead, where the image's own lane is: the neighbours tell the lanes apart — a pose
+    one lane over puts the lane beside it on the kerb or on the car's own lane. 1 where the pose
+    stands in no lanelet heading its way (off the road, or against the traffic).
+
+    ``probs``: (3,h,w) P(direct), P(alternative), P(background) (``PerceptionOutput.probs``).
     """
     T = np.asarray(T_world_vehicle, dtype=float).reshape(-1, 4, 4)
     lanes = index.lanelets_at(T)
-    out = np.where(lanes >= 0, 0.5, 1.0)
-    points, ids = index.lane_centres[0], index.lane_centre_ids
-    R_cv, t_cv = camera.camera_from_vehicle
-    h, w = direct.shape
+    out = np.ones(len(T))
+    points, _, _, tree = index.lane_centres
+    ids = index.lane_centre_ids
     for lane in np.unique(lanes[lanes >= 0]):
         sel = np.flatnonzero(lanes == lane)
-        P = points[ids == lane]                                            # (P,2) in driving order
         Tw = T[sel]
-        rel = P[None] - Tw[:, None, :2, 3]                                 # (S,P,2)
-        pv = np.einsum("spc,scd->spd", np.concatenate([rel, np.zeros(rel.shape[:2] + (1,))], axis=2),
-                       Tw[:, :3, :3])                                      # world offsets in the vehicle frame
-        pv[..., 2] = 0.0                                                   # on the pose's road plane
-        x = pv[..., 0]
-        uv, z = _pixels(pv @ R_cv.T + t_cv, camera.K)
-        ui, vi = np.round(uv[..., 0]).astype(np.int64), np.round(uv[..., 1]).astype(np.int64)
-        seen = (x >= ahead[0]) & (x <= ahead[1]) & (z > 0.1) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
-        p = direct[np.clip(vi, 0, h - 1), np.clip(ui, 0, w - 1)]
-        n = seen.sum(axis=1)
-        mean = np.sum(np.where(seen, 1.0 - p, 0.0), axis=1) / np.maximum(n, 1)
-        out[sel] = np.where(n >= min_points, mean, 0.5)
+        own, n_own = _mean_on_pixels(points[ids == lane], Tw, camera, probs[0], ahead, max_side)
+        cost = np.where(n_own >= min_points, 1.0 - own, 0.5)
+        reach = _lanes_ahead(index, int(lane))
+        centre = Tw[:, :2, 3].mean(axis=0)
+        radius = ahead[1] + max_side + float(np.max(np.linalg.norm(Tw[:, :2, 3] - centre, axis=1)))
+        near = np.asarray(tree.query_ball_point(centre, radius), dtype=np.int64)
+        mine = np.isin(ids, list(reach))
+        others = near[~mine[near]]
+        if len(others):
+            d, _ = cKDTree(points[mine]).query(points[others], distance_upper_bound=2.0)
+            others = others[~np.isfinite(d)]
+        alt, n_alt = _mean_on_pixels(points[others], Tw, camera, probs[1], ahead, max_side)
+        out[sel] = np.where(n_alt >= min_points, 0.5 * (cost + 1.0 - alt), cost)
     return out
 
 
@@ -293,7 +330,7 @@ def lane_term(index: MapIndex, T_world_vehicle: np.ndarray, camera: PinholeCamer
     T = np.asarray(T_world_vehicle, dtype=float).reshape(-1, 4, 4)
     if not weight:
         return np.zeros(len(T))
-    return weight * config.single_frame_effective_points * ego_lane_cost(index, T, camera, perception.probs[0])
+    return weight * config.single_frame_effective_points * ego_lane_cost(index, T, camera, perception.probs)
 
 
 def objective(points: np.ndarray, T_world_vehicle: np.ndarray, camera: PinholeCamera, cm, T_start,

@@ -130,6 +130,26 @@ class MapIndex:
                 np.concatenate(half) if half else np.zeros(0), cKDTree(P) if len(P) else None,
                 np.concatenate(ids) if ids else np.zeros(0, dtype=np.int64))
 
+    @cached_property
+    def lane_successors(self) -> tuple[tuple[int, ...], ...]:
+        """For each road lanelet (its position in ``map.road_lanelets``), those that continue it:
+        whose centre line starts within 1 m of where its own ends, heading within 45° of its end
+        (a junction's branches are several). Lanelets without a centre line have none."""
+        P, D, _, tree = self.lane_centres
+        ids = self.lane_centre_ids
+        n = len(self.map.road_lanelets)
+        if tree is None:
+            return ((),) * n
+        first = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
+        last = np.r_[first[1:] - 1, len(ids) - 1]
+        starts = cKDTree(P[first])
+        out: list[tuple[int, ...]] = [()] * n
+        for a, b in zip(first, last):
+            near = starts.query_ball_point(P[b], 1.0)
+            out[int(ids[a])] = tuple(sorted(int(ids[first[j]]) for j in near
+                                            if ids[first[j]] != ids[a] and D[first[j]] @ D[b] > math.cos(math.pi / 4)))
+        return tuple(out)
+
     def on_road(self, T_world_vehicle, max_offset: float = 1.0, max_angle_deg: float = 30.0) -> bool:
         """Whether the vehicle stands in a road lanelet and heads its way: some lanelet centre
         point lies within its half width + ``max_offset`` m (horizontally) of the vehicle and
