@@ -112,3 +112,23 @@ def test_lanelets_at_agrees_with_on_road_and_a_scan_of_every_lanelet(fixture_map
         ok = (dirs @ t[:2, 0] >= np.cos(np.radians(30.0))) & (d <= half + 0.5)
         assert lane == (index.lane_centre_ids[np.flatnonzero(ok)[np.argmin(d[ok])]] if ok.any() else -1)
     assert 50 < (got >= 0).sum() < 350                      # both outcomes occur
+
+
+def test_lane_successors_are_the_lanelets_whose_bounds_start_where_its_own_end(drive):
+    """A city's lanelets: ``lane_successors`` agrees with the bounds themselves — b continues a
+    exactly when b's left and right bounds start within 0.2 m of where a's end (its points in
+    driving order), and every lanelet of a closed street grid has at least one."""
+    _, hd, index = drive
+
+    def ends(ll):
+        left = hd.lines[ll.left].points[::-1 if ll.left_inverted else 1, :2]
+        right = hd.lines[ll.right].points[::-1 if ll.right_inverted else 1, :2]
+        return left[0], left[-1], right[0], right[-1]
+
+    lls = hd.road_lanelets
+    e = [ends(ll) for ll in lls]
+    expected = [tuple(j for j in range(len(lls)) if j != i
+                      and np.linalg.norm(e[j][0] - e[i][1]) < 0.2 and np.linalg.norm(e[j][2] - e[i][3]) < 0.2)
+                for i in range(len(lls))]
+    assert index.lane_successors == tuple(expected)
+    assert all(len(s) >= 1 for s in index.lane_successors)
