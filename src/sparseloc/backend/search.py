@@ -17,7 +17,8 @@ that look where the start looks: at a start 7° off in yaw it preferred yaws far
 
 Lane borders alike cannot tell two lanes apart; the network's classes can (direct drivable is
 the car's own lane). :func:`ego_lane_cost` scores a pose by how little the image calls its own
-lanelet's centre line direct, and ``SearchConfig.lane_weight`` adds it to the ranking (the
+lanelet's centre line direct and the other lanes' centre lines in view alternative, and
+``SearchConfig.lane_weight`` adds it to the ranking (the
 start's search and the lane check of ``sparseloc.run`` use it; single images gain nothing from it).
 
 With ``ground`` every hypothesis is put on the map's road plane (height above it 0, body axis
