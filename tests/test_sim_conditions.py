@@ -51,15 +51,22 @@ GOLDEN_SEED = 5
 # image's mean per channel, to IMAGE_MEAN_TOL: OpenCV's releases rasterise and encode a few
 # pixels differently (4.11-4.13, 4.14 and 5.x give three different sets of bytes for the same
 # scene; the JPEGs' means differ by < 0.02 grey levels, the label rasters' by two pixels of
-# 230 400), so their bytes would pin the library, not the simulator. Every other file (poses,
-# odometry, map, metadata) is pinned byte for byte by CLEAN_DRIVE_DIGEST. A deliberate change of
-# the simulator's output changes them: regenerate both with ``python tests/test_sim_conditions.py
-# DIR`` and say so in the commit.
-CLEAN_DRIVE_DIGEST = "8981a2ba90c08af752a3b41fae7abcf0b675f666106ddcacffaa8a83be4bea87"
+# 230 400), so their bytes would pin the library, not the simulator. The odometry's numbers come
+# out of matrix products whose last bits depend on the BLAS kernel the CPU selects (3e-14 between
+# OpenBLAS's Haswell and Prescott kernels, OPENBLAS_CORETYPE), so odometry.txt is pinned by its
+# values, to ODOMETRY_TOL. Every other file (poses, map, metadata) is pinned byte for byte by
+# CLEAN_DRIVE_DIGEST. A deliberate change of the simulator's output changes them: regenerate all
+# three with ``python tests/test_sim_conditions.py DIR`` and say so in the commit. (The digest was
+# re-taken without odometry.txt when the old pin, which held its bytes, stopped holding on a CPU
+# whose OpenBLAS kernel differed: the simulator's code had not changed since the pin was taken.)
+CLEAN_DRIVE_DIGEST = "ede783dd8d54c1189675de1e5be52f2d3b0cd842e469a9aadd04328ade28002b"
 CLEAN_DRIVE_IMAGES = Path(__file__).parent / "data" / "clean_drive_image_means.json"
+CLEAN_DRIVE_ODOMETRY = Path(__file__).parent / "data" / "clean_drive_odometry.txt"
+ODOMETRY_TOL = 1e-12
 # by file type: grey levels of a camera JPEG; label raster: 5e-4 = about 100 pixels a class over
 IMAGE_MEAN_TOL = {".jpeg": 0.1, ".png": 5e-4}
 ENCODED = tuple(IMAGE_MEAN_TOL)
+BY_VALUE = (*ENCODED, "odometry.txt")     # pinned by their values, not their bytes
 
 
 def folder_digest(root: Path, skip: tuple[str, ...] = ()) -> str:
@@ -184,7 +191,10 @@ def test_the_cli_refuses_a_bad_condition_in_one_line_and_explains_each_in_its_he
 
 
 def test_a_drive_without_conditions_is_the_drive_of_before(golden, clean):
-    assert folder_digest(golden, skip=ENCODED) == CLEAN_DRIVE_DIGEST
+    assert folder_digest(golden, skip=BY_VALUE) == CLEAN_DRIVE_DIGEST
+    odo_want, odo_got = (np.loadtxt(f, comments="#") for f in (CLEAN_DRIVE_ODOMETRY, golden / "odometry.txt"))
+    assert odo_got.shape == odo_want.shape
+    np.testing.assert_allclose(odo_got, odo_want, rtol=0, atol=ODOMETRY_TOL)
     want, got = json.loads(CLEAN_DRIVE_IMAGES.read_text()), image_means(golden)
     assert sorted(got) == sorted(want)
     off = {k: np.abs(np.subtract(got[k], want[k])).max() / IMAGE_MEAN_TOL[Path(k).suffix] for k in want}
@@ -397,4 +407,5 @@ if __name__ == "__main__":   # regenerate the clean drive's pins: python tests/t
     CLEAN_DRIVE_IMAGES.parent.mkdir(exist_ok=True)
     rows = [f"  {json.dumps(k)}: {json.dumps(v)}" for k, v in image_means(root).items()]
     CLEAN_DRIVE_IMAGES.write_text("{\n" + ",\n".join(rows) + "\n}\n")
-    print("CLEAN_DRIVE_DIGEST =", folder_digest(root, skip=ENCODED))
+    CLEAN_DRIVE_ODOMETRY.write_bytes((root / "odometry.txt").read_bytes())
+    print("CLEAN_DRIVE_DIGEST =", folder_digest(root, skip=BY_VALUE))
