@@ -2,7 +2,9 @@
 
 Simulates a short drive (oracle perception), runs Table I trials at ±1 m / ±7.5° with the road
 plane, and prints the median and 90th-percentile time per trial and the success count of each
-method. Target (issue #20): a search trial takes <= 0.3 s median on one core.
+method. Target (issue #20): a search trial takes <= 0.3 s median on one core. ``start``: the
+search a GNSS-grade start runs on each of its first images (3 m / 10° prior, along the road too,
+the ego-lane term at weight 1), from the same starts; no target.
 
 Usage: python benchmarks/bench_single_frame.py [--trials 40] [--seed 1] [--json]
 """
@@ -23,13 +25,14 @@ import numpy as np  # noqa: E402
 cv2.setNumThreads(1)
 
 from sparseloc.backend.localizer import LocalizerConfig, localize_single_frame  # noqa: E402
-from sparseloc.backend.search import global_search  # noqa: E402
+from sparseloc.backend.search import SearchConfig, global_search  # noqa: E402
 from sparseloc.costmap import CostMapConfig  # noqa: E402
 from sparseloc.datasets import read_lyft_sequence  # noqa: E402
 from sparseloc.experiments.single_frame import (SUCCESS_LAT_M, SUCCESS_YAW_DEG, perturbations,  # noqa: E402
                                                 prior_sigma_for)
 from sparseloc.geometry import pose_error  # noqa: E402
 from sparseloc.maps import MapIndex, read_lanelet2  # noqa: E402
+from sparseloc.run import gnss_noise  # noqa: E402
 from sparseloc.sim.city import CityConfig  # noqa: E402
 from sparseloc.sim.oracle import OraclePerception  # noqa: E402
 from sparseloc.sim.pipeline import simulate_drive_dataset  # noqa: E402
@@ -57,15 +60,19 @@ def main() -> None:
     D = perturbations(len(ks), 1.0, 7.5, seed=5)
     prior = prior_sigma_for(1.0, 7.5)
     res = {}
-    for name in ("local", "search"):
+    methods = ("local", "search", "start")
+    for name in methods:
         times, ok = [], 0
         for i, k in enumerate(ks):
             T_gt = seq.T_world_vehicle[k]
             t = time.perf_counter()
             if name == "local":
                 T = localize_single_frame(index, seq.camera, per[i], T_gt @ D[i], cfg, prior_sigma=prior, ground=True)[0]
-            else:
+            elif name == "search":
                 T = global_search(index, seq.camera, per[i], T_gt @ D[i], prior, cfg, ground=True).T_world_vehicle
+            else:
+                T = global_search(index, seq.camera, per[i], T_gt @ D[i], gnss_noise(3.0, 10.0), cfg,
+                                  SearchConfig(lane_weight=1.0, search_lon=True), ground=True).T_world_vehicle
             times.append(time.perf_counter() - t)
             e = pose_error(T_gt, T)
             ok += bool(abs(e.lat) < SUCCESS_LAT_M and abs(np.degrees(e.yaw)) < SUCCESS_YAW_DEG)
@@ -77,7 +84,7 @@ def main() -> None:
         print(json.dumps(res))
         return
     print(f"{len(ks)} trials at ±1 m / ±7.5°, oracle perception, road plane, one core")
-    for name in ("local", "search"):
+    for name in methods:
         r = res[name]
         print(f"  {name:<7} median {r['median_s'] * 1e3:6.0f} ms  p90 {r['p90_s'] * 1e3:6.0f} ms  "
               f"success {r['successes']}/{r['trials']}")

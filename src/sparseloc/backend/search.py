@@ -269,9 +269,8 @@ def _mean_on_pixels(P: np.ndarray, T: np.ndarray, camera: PinholeCamera, plane: 
     R_cv, t_cv = camera.camera_from_vehicle
     h, w = plane.shape
     rel = P[None] - T[:, None, :2, 3]                                      # (S,P,2)
-    pv = np.einsum("spc,scd->spd", np.concatenate([rel, np.zeros(rel.shape[:2] + (1,))], axis=2),
-                   T[:, :3, :3])                                          # world offsets in the vehicle frame
-    pv[..., 2] = 0.0                                                       # on the pose's road plane
+    pv = np.zeros(rel.shape[:2] + (3,))                                    # on the pose's road plane (z 0)
+    pv[..., :2] = rel @ T[:, :2, :2]                                       # world offsets in the vehicle frame
     uv, z = _pixels(pv @ R_cv.T + t_cv, camera.K)
     ui, vi = np.round(uv[..., 0]).astype(np.int64), np.round(uv[..., 1]).astype(np.int64)
     seen = ((pv[..., 0] >= ahead[0]) & (pv[..., 0] <= ahead[1]) & (np.abs(pv[..., 1]) <= max_side) & (z > 0.1)
