@@ -59,6 +59,7 @@ def test_the_paper_configuration_turns_off_exactly_the_additions():
         "effective_points",                        # every border point a full term (§5's sum)
         "lane_cauchy_k", "light_cauchy_k",         # rho(x) = log(1 + x): the Cauchy at 1 sigma
         "costmap_config.combine",                  # distance transform and probability weighting (§3)
+        "route_bounds",                            # the visible lane-border map points only (§5)
     }
     assert p.ground_sigma is None and p.estimate_scale is False and not p.estimate_yaw_bias
     assert p.occlusion_px == 0.0 and p.light_gate_chi2 is None and p.effective_points is None
@@ -66,7 +67,7 @@ def test_the_paper_configuration_turns_off_exactly_the_additions():
     assert p.lane_cauchy_k == p.light_cauchy_k == 1.0
     assert p.costmap == "d+" and p.costmap_config.combine == "dist_plus_prob" in COMBINE_MODES
     assert p.costmap_config.ridge_width == 0.0                  # Otsu on u itself
-    assert p.use_lights and p.window == 10
+    assert p.use_lights and p.window == 10 and not p.route_bounds and d.route_bounds
     assert p.additions() == ()
     assert LocalizerConfig.for_backend("paper") == p
 

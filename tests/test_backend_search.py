@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 
 from sparseloc.backend.factors import ground_error, lane_border_error
-from sparseloc.backend.localizer import LocalizerConfig, localize_single_frame
+from sparseloc.backend.localizer import LocalizerConfig, best_way, in_view, localize_single_frame
 from sparseloc.backend.occlusion import on_road
 from sparseloc.backend.search import (
     SearchConfig,
+    border_fit,
     ego_lane_cost,
     global_search,
     hypothesis_grid,
@@ -55,6 +56,60 @@ def test_vectorised_projection_and_score_equal_the_one_pose_code(drive):
         assert n[h] == len(own) and mean[h] == pytest.approx(float(np.mean(r**2)), rel=1e-9)
     assert np.argmin(score_poses(pts, np.concatenate([T_gt[None], poses]), seq.camera, cm.sample, cm.cap,
                                  4.0, 3.0)) == 0
+
+
+def _junction_frames(seq, index, config, min_points=20):
+    """Frames at junctions: the true pose sees at least ``min_points`` of a way's unpainted
+    bounds, and fewer than 40 painted border points within 15 m."""
+    out = []
+    for k in range(5, len(seq) - 5):
+        T = seq.T_world_vehicle[k]
+        lane = int(index.lanelets_at(T[None])[0])
+        vis = index.visible(T, seq.camera, max_range=config.border_range, margin=config.image_margin)
+        ways = index.ways_ahead(lane) if lane >= 0 else ()
+        if (vis.depth < 15).sum() < 40 and any(in_view(P, seq.camera, T, config).sum() >= min_points for P in ways):
+            out.append(k)
+    return out
+
+
+def test_border_fit_takes_the_way_that_fits_best_as_one_pose_at_a_time_would(drive):
+    """Poses around a junction: ``border_fit``'s mean is, pose by pose, the least mean robust
+    cost (``lane_border_error``) of the pose's visible border points together with one way's
+    unpainted bounds in view (projected one pose at a time), over the ways in view — and the
+    way ``best_way`` picks for the LM stages is that one. Without the map (or with
+    ``route_bounds`` off) it is ``visible_cost``."""
+    seq, _, index = drive
+    k = _junction_frames(seq, index, CFG)[5]
+    per = OraclePerception(seq, index, seed=0)(k, seq.images[k])
+    cm = build_costmap(per, "d+", CFG.costmap_config)
+    poses = seq.T_world_vehicle[k][None] @ perturbations(12, 0.8, 4.0, seed=4)
+    mean, n = border_fit(index.points, poses, seq.camera, cm, 4.0, CFG, index=index)
+    plain = visible_cost(index.points, poses, seq.camera, cm, 4.0, 3.0, CFG.border_range, CFG.image_margin)
+    for got in (border_fit(index.points, poses, seq.camera, cm, 4.0, CFG),
+                border_fit(index.points, poses, seq.camera, cm, 4.0, LocalizerConfig(route_bounds=False,
+                           costmap_config=CFG.costmap_config), index=index)):
+        np.testing.assert_array_equal(got[0], plain[0])
+    changed = 0
+    for h, T in enumerate(poses):
+        own = index.visible(T, seq.camera, max_range=CFG.border_range, margin=CFG.image_margin).points
+        lane = int(index.lanelets_at(T[None])[0])
+        c = seq.camera.T_world_camera(T)[:2, 3]
+        fits = []
+        for P in index.ways_ahead(lane) if lane >= 0 else ():
+            keep = [i for i in range(len(P)) if seq.camera.project(P[i:i + 1], T, margin=CFG.image_margin).valid[0]
+                    and np.hypot(*(P[i, :2] - c)) <= CFG.border_range]
+            if keep:
+                r, _ = lane_border_error(as_pose3(T), np.concatenate([own, P[keep]]), seq.camera, cm.sample,
+                                         cm.cap, 4.0, 3.0)
+                fits.append((float(np.mean(r**2)), len(own) + len(keep), P))
+        if not fits:
+            assert mean[h] == plain[0][h] and n[h] == len(own)
+            continue
+        want, count, way = min(fits, key=lambda f: f[0])
+        assert mean[h] == pytest.approx(want, rel=1e-9) and n[h] == count
+        assert np.array_equal(best_way(index, seq.camera, T, own, cm, 4.0, CFG), way)
+        changed += 1
+    assert changed >= 8                 # most poses see a way there
 
 
 def test_each_pose_drops_the_points_the_image_hides_as_the_occlusion_filter_does(drive):
@@ -143,6 +198,28 @@ def test_search_recovers_starts_the_local_solver_alone_loses(drive):
     assert confident >= 15 and confident_right >= 0.9 * confident, (confident_right, confident)
     assert (ok["search"] - confident_right) / max(len(ks) - confident, 1) < confident_right / confident, (
         ok, confident_right, confident)
+
+
+def test_the_ways_unpainted_bounds_place_single_images_at_junctions(drive):
+    """At junctions the map's painted borders are far or few and the image's direct area
+    shows the route's way: with its unpainted bounds (``route_bounds``, the default) the search
+    succeeds from ±1 m / ±7.5° starts far more often than with the painted borders alone
+    (measured 28 against 16 of 30 trials)."""
+    seq, _, index = drive
+    orc = OraclePerception(seq, index, seed=0)
+    ks = _junction_frames(seq, index, CFG)
+    ks = ks[:: max(1, len(ks) // 30)][:30]
+    D, prior = perturbations(len(ks), 1.0, 7.5, seed=5), prior_sigma_for(1.0, 7.5)
+    ok = {}
+    for on in (False, True):
+        cfg = LocalizerConfig(costmap_config=CFG.costmap_config, route_bounds=on)
+        ok[on] = 0
+        for i, k in enumerate(ks):
+            T_gt = seq.T_world_vehicle[k]
+            res = global_search(index, seq.camera, orc(int(k), seq.images[k]), T_gt @ D[i], prior, cfg, ground=True)
+            e = pose_error(T_gt, res.T_world_vehicle)
+            ok[on] += abs(e.lat) < 0.5 and abs(np.degrees(e.yaw)) < 2.5
+    assert len(ks) == 30 and ok[True] >= 25 and ok[True] >= ok[False] + 6, ok
 
 
 def test_single_frame_command_reports_what_an_independent_loop_measures(drive, tmp_path):

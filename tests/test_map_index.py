@@ -132,3 +132,40 @@ def test_lane_successors_are_the_lanelets_whose_bounds_start_where_its_own_end(d
                 for i in range(len(lls))]
     assert index.lane_successors == tuple(expected)
     assert all(len(s) >= 1 for s in index.lane_successors)
+
+
+def test_ways_ahead_are_the_unpainted_bounds_of_each_branch(drive):
+    """A city's junctions: ``unpainted_bounds`` holds exactly the road lanelets' bounds that are
+    not visible lines (the connectors'), and ``ways_ahead`` of a lanelet has one entry per set of
+    such bounds met along a way of three lanelets — computed here from the lanelets' bounds by
+    walking every way (successors from the bounds' ends, as above)."""
+    _, hd, index = drive
+    lls = hd.road_lanelets
+    unpainted = {b for ll in lls for b in (ll.left, ll.right) if not hd.lines[b].visible}
+    assert set(index.unpainted_bounds) == unpainted and unpainted
+    for b, P in index.unpainted_bounds.items():
+        np.testing.assert_allclose(P, resample_polyline(hd.lines[b].points, index.spacing))
+
+    def ends(ll):
+        left = hd.lines[ll.left].points[::-1 if ll.left_inverted else 1, :2]
+        right = hd.lines[ll.right].points[::-1 if ll.right_inverted else 1, :2]
+        return left[0], left[-1], right[0], right[-1]
+
+    e = [ends(ll) for ll in lls]
+    succ = [[j for j in range(len(lls)) if j != i and np.linalg.norm(e[j][0] - e[i][1]) < 0.2
+             and np.linalg.norm(e[j][2] - e[i][3]) < 0.2] for i in range(len(lls))]
+    branching = 0
+    for i in range(len(lls)):
+        expected = set()
+        for j in succ[i] or [None]:
+            for k in (succ[j] or [None]) if j is not None else [None]:
+                way = {b for q in (i, j, k) if q is not None for b in (lls[q].left, lls[q].right) if b in unpainted}
+                if way:
+                    expected.add(frozenset(way))
+        got = index.ways_ahead(i)
+        assert len(got) == len(expected), i
+        # each way is the points of one expected set of bounds, each bound once
+        want = [np.concatenate([index.unpainted_bounds[b] for b in sorted(w)]) for w in expected]
+        assert all(sum(P.shape == Q.shape and np.array_equal(P, Q) for Q in want) == 1 for P in got), i
+        branching += len(got) > 1
+    assert branching >= 20           # lanelets before a junction see a way per branch

@@ -83,7 +83,7 @@ def image_fit(index: MapIndex, camera, perception: PerceptionOutput, T_world_veh
     spread = float(np.max(np.linalg.norm(T[:, :2, 3] - T[:1, :2, 3], axis=1)))
     pts = candidate_points(index, camera, T[0], config.border_range + spread + 2.0)
     fit = (objective(pts, T, camera, cm, T[0], np.ones(6), config, FINE_SIGMA_PX, prior_weight=0.0,
-                     road=occlusion_mask(perception, config))
+                     road=occlusion_mask(perception, config), index=index)
            + lane_term(index, T, camera, perception, config, lane_weight))
     return np.minimum(np.nan_to_num(fit, nan=cap, posinf=cap), cap)
 

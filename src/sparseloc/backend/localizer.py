@@ -86,6 +86,9 @@ class LocalizerConfig:
                                      # body relative to the road plane of the map borders within
                                      # ground_radius; None = off
     ground_radius: float = 12.0      # m
+    route_bounds: bool = True        # single images and searches also fit the unpainted bounds of
+                                     # the way ahead that fits best (MapIndex.ways_ahead), which the
+                                     # image shows as edges of the direct drivable area
 
     @classmethod
     def default(cls, **changes) -> LocalizerConfig:
@@ -176,6 +179,7 @@ ADDITIONS: dict[str, dict] = {
                       "light_cauchy_k": 1.0},          # rho(x) = log(1 + x) is 1 sigma
     "distance-only-costmap": {"costmap_config": {"combine": "dist_plus_prob"}},
                                                        # D+ without the probability weighting
+    "route-bounds": {"route_bounds": False},           # single images fit the way ahead's unpainted bounds
 }
 
 
@@ -488,6 +492,43 @@ def road_surface_factor(index: MapIndex, cfg: LocalizerConfig, key: int, guess: 
     return ground_factor(key, plane[0], plane[1], np.asarray(cfg.ground_sigma, dtype=float))
 
 
+def in_view(points: np.ndarray, camera: PinholeCamera, T_world_vehicle, config: LocalizerConfig) -> np.ndarray:
+    """(K,) bool: which of the (K,3) world points the pose sees as :meth:`MapIndex.visible` sees
+    border points: in front, ``config.image_margin`` px inside the image, within
+    ``config.border_range`` m (horizontally) of the camera."""
+    T = as_matrix(T_world_vehicle)
+    if not len(points):
+        return np.zeros(0, bool)
+    c = camera.T_world_camera(T)[:2, 3]
+    return (camera.project(points, T, margin=config.image_margin).valid
+            & (np.linalg.norm(points[:, :2] - c, axis=1) <= config.border_range))
+
+
+def best_way(hd_index: MapIndex, camera: PinholeCamera, T_world_vehicle, points: np.ndarray, cm,
+             sigma: float, config: LocalizerConfig) -> np.ndarray:
+    """The unpainted bounds (K,3) of the way ahead (:meth:`MapIndex.ways_ahead` of the lanelet
+    the pose stands in) that fits the cost map best together with the visible border ``points``
+    (M,3): least mean robust cost (:func:`~sparseloc.backend.factors.lane_border_error`) over
+    both, each way's points :func:`in_view`. At a junction the image's direct area follows one
+    branch, the route's. None in view, or no lanelet: an empty array."""
+    T = as_matrix(T_world_vehicle)
+    best, best_cost = np.zeros((0, 3)), np.inf
+    lane = int(hd_index.lanelets_at(T[None])[0])
+    if lane < 0:
+        return best
+    r, _ = lane_border_error(as_pose3(T), points, camera, cm, cm.cap, sigma, config.lane_cauchy_k)
+    base = float(np.sum(r**2))
+    for P in hd_index.ways_ahead(lane):
+        seen = in_view(P, camera, T, config)
+        if not seen.any():
+            continue
+        rw, _ = lane_border_error(as_pose3(T), P[seen], camera, cm, cm.cap, sigma, config.lane_cauchy_k)
+        cost = (base + float(np.sum(rw**2))) / (len(points) + int(seen.sum()))
+        if cost < best_cost:
+            best, best_cost = P, cost
+    return best
+
+
 def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception: PerceptionOutput,
                           T_init, config: LocalizerConfig = LocalizerConfig(),
                           max_iterations: int = 30,
@@ -502,7 +543,8 @@ def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception:
     4 px, the σ single images were tuned with (the pose graph's ``lane_sigma_px`` is wider). A very weak prior at the
     initial pose keeps the unobserved direction (longitudinal on a straight road) from drifting;
     ``prior_sigma`` (6,) [ω rad, v m] replaces it when the start's uncertainty is known.
-    The last stage drops the border points the image hides from the pose the earlier ones found
+    With ``config.route_bounds`` each stage also fits the unpainted bounds of the way ahead that
+    fits best at the start (:func:`best_way`, on the first stage's cost map). The last stage drops the border points the image hides from the pose the earlier ones found
     (the pose graph's occlusion filter, ``config.occlusion_px``; 0: keep all): from the start,
     metres and degrees off, the road projects elsewhere and the filter would drop true borders
     (tuning drive 11, oracle, ±1 m/±7.5°, no road plane: 48 % with no filter, 38.5 % filtering
@@ -529,9 +571,14 @@ def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception:
         cm_cfg = dataclasses.replace(cfg.costmap_config, cap=cap) if cap else cfg.costmap_config
         sig = sigma or cfg.lane_sigma_px
         cm = build_costmap(perception, cfg.costmap, cm_cfg)
-        pts = vis.points
+        pts, uv = vis.points, vis.uv
+        if cfg.route_bounds:
+            if stage == 0:
+                way = best_way(hd_index, camera, T, pts, cm, sig, cfg)
+            seen = in_view(way, camera, T, cfg)
+            pts, uv = np.concatenate([pts, way[seen]]), np.concatenate([uv, camera.project(way[seen], T).uv])
         if cfg.occlusion_px > 0 and stage == len(stages) - 1:
-            pts = pts[on_road(vis.uv, perception, cfg.occlusion_px)]
+            pts = pts[on_road(uv, perception, cfg.occlusion_px)]
             if not len(pts):
                 return T.matrix(), float("nan"), 0
         pts = pts[subsample(len(pts), cfg.max_points)]
@@ -553,4 +600,5 @@ def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception:
     return T.matrix(), float(np.sum(r**2)), len(pts)
 
 
-__all__ = ["DEFAULT_PRIOR_SIGMA", "Localizer", "LocalizerConfig", "PoseEstimate", "localize_single_frame"]
+__all__ = ["DEFAULT_PRIOR_SIGMA", "Localizer", "LocalizerConfig", "PoseEstimate", "localize_single_frame",
+           "best_way", "in_view"]

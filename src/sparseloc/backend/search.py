@@ -252,6 +252,35 @@ def visible_cost(points: np.ndarray, T_world_vehicle: np.ndarray, camera: Pinhol
         return np.where(n > 0, total / np.maximum(n, 1), np.nan), n
 
 
+def border_fit(points: np.ndarray, T_world_vehicle: np.ndarray, camera: PinholeCamera, cm, sigma: float,
+               config: LocalizerConfig, road=None, index: MapIndex | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`visible_cost` of the (P,3) border points for (H,4,4) poses and, with ``index`` and
+    ``config.route_bounds``, of the unpainted bounds of the way ahead too
+    (:meth:`MapIndex.ways_ahead` of the lanelet each pose stands in): per pose the way in view of
+    least mean cost over its points and the border points together (even where that is more
+    than the border points' alone: the image shows the route's way), as
+    :func:`~sparseloc.backend.localizer.way_in_view` chooses it for one pose. Returns (mean
+    (H,), count (H,)), the mean NaN where a pose sees no point."""
+    T = np.asarray(T_world_vehicle, dtype=float).reshape(-1, 4, 4)
+    args = (camera, cm, sigma, config.lane_cauchy_k, config.border_range, config.image_margin)
+    mean, n = visible_cost(points, T, *args, road=road)
+    if index is None or not config.route_bounds:
+        return mean, n
+    total = np.where(n > 0, mean, 0.0) * n
+    lanes = index.lanelets_at(T)
+    for lane in np.unique(lanes[lanes >= 0]):
+        sel = np.flatnonzero(lanes == lane)
+        best_mean, best_n = np.full(len(sel), np.inf), n[sel]
+        for P in index.ways_ahead(int(lane)):
+            m, k = visible_cost(P, T[sel], *args, road=road)
+            cand = (total[sel] + np.where(k > 0, m, 0.0) * k) / np.maximum(n[sel] + k, 1)
+            better = (k > 0) & (cand < best_mean)
+            best_mean, best_n = np.where(better, cand, best_mean), np.where(better, n[sel] + k, best_n)
+        seen = np.isfinite(best_mean)           # a way in view must fit: the image shows the route's
+        mean[sel], n[sel] = np.where(seen, best_mean, mean[sel]), best_n
+    return mean, n
+
+
 def _lanes_ahead(index: MapIndex, lane: int, depth: int = 2) -> set[int]:
     """``lane`` and the lanelets that continue it, ``depth`` steps on (:attr:`MapIndex.lane_successors`)."""
     out, frontier = {lane}, {lane}
@@ -335,17 +364,17 @@ def lane_term(index: MapIndex, T_world_vehicle: np.ndarray, camera: PinholeCamer
 
 def objective(points: np.ndarray, T_world_vehicle: np.ndarray, camera: PinholeCamera, cm, T_start,
               start_sigma: np.ndarray, config: LocalizerConfig, sigma: float, min_points: int = 5,
-              prior_weight: float = 1.0, road=None) -> np.ndarray:
+              prior_weight: float = 1.0, road=None, index: MapIndex | None = None) -> np.ndarray:
     """(H,) what the single-frame solver minimises, comparable across poses: the mean border
     cost of :func:`visible_cost` over each pose's own points, times the points the solver lets
     one image count as (``config.single_frame_effective_points``), plus the start prior's
     squared Mahalanobis distance (GTSAM's ``Logmap(T_start⁻¹·T)`` whitened by ``start_sigma``).
     Poses that see fewer than ``min_points`` points get inf; ``prior_weight`` scales the prior
     term (below 1: the image has the larger say); ``road``: :func:`occlusion_mask` of the image
-    (points it hides from a pose do not count for that pose)."""
+    (points it hides from a pose do not count for that pose); ``index``: the map, for the
+    unpainted bounds of the way ahead (:func:`border_fit`; without it the border points alone)."""
     T = np.asarray(T_world_vehicle, dtype=float).reshape(-1, 4, 4)
-    mean, n = visible_cost(points, T, camera, cm, sigma, config.lane_cauchy_k, config.border_range,
-                           config.image_margin, road=road)
+    mean, n = border_fit(points, T, camera, cm, sigma, config, road=road, index=index)
     P0 = as_pose3(T_start)
     sig = np.maximum(np.asarray(start_sigma, dtype=float).reshape(6), 1e-9)
     prior = np.array([np.sum((gtsam.Pose3.Logmap(P0.between(as_pose3(t))) / sig) ** 2) for t in T])
@@ -390,7 +419,7 @@ def global_search(index: MapIndex, camera: PinholeCamera, perception: Perception
     few = pts[subsample(len(pts), search.coarse_points)]
     road = occlusion_mask(perception, config)
     scores = objective(few, poses, camera, coarse, T0, sigma6, config, search.coarse_sigma,
-                       prior_weight=prior_weight, road=road)
+                       prior_weight=prior_weight, road=road, index=index)
     scores = scores + lane_term(index, poses, camera, perception, config, search.lane_weight)
     picked = _pick_distinct(np.argsort(scores, kind="stable"), poses, search.refine, search)
 
@@ -401,7 +430,7 @@ def global_search(index: MapIndex, camera: PinholeCamera, perception: Perception
         refined.append(T)
     fine = build_costmap(perception, config.costmap, config.costmap_config)
     costs = objective(pts, np.stack(refined), camera, fine, T0, sigma6, config, FINE_SIGMA_PX,
-                      prior_weight=prior_weight, road=road)
+                      prior_weight=prior_weight, road=road, index=index)
     costs = costs + lane_term(index, np.stack(refined), camera, perception, config, search.lane_weight)
     order = np.argsort(costs, kind="stable")
     best = int(order[0])
@@ -457,7 +486,7 @@ def check_lane(index: MapIndex, camera: PinholeCamera, perception: PerceptionOut
     pts = candidate_points(index, camera, T, config.border_range + 2.5 * lat_sigma_m + 2.0, SearchConfig().max_points)
     both = np.stack([T, T_alt])
     here, there = (objective(pts, both, camera, fine, T, sigma, config, FINE_SIGMA_PX, prior_weight=prior_weight,
-                             road=occlusion_mask(perception, config))
+                             road=occlusion_mask(perception, config), index=index)
                    + lane_term(index, both, camera, perception, config, lane_weight))
     shift = float(pose_error(T, T_alt).lat)
     if not (np.isfinite(here) and np.isfinite(there)):     # too few points seen to compare

@@ -50,7 +50,7 @@ def summed_objective(index: MapIndex, seq: Sequence, cfg: LocalizerConfig, T0: n
         Tj = C @ T[None]
         pts = candidate_points(index, seq.camera, T0 @ T, cfg.border_range + 10.0)
         total += np.nan_to_num(objective(pts, Tj, seq.camera, fine, T0 @ T, noise_sigma, cfg, FINE_SIGMA_PX,
-                                         road=occlusion_mask(p, cfg))
+                                         road=occlusion_mask(p, cfg), index=index)
                                + lane_term(index, Tj, seq.camera, p, cfg, lane_weight), nan=np.inf, posinf=1e9)
     return total
 

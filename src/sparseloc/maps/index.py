@@ -150,6 +150,38 @@ class MapIndex:
                                             if ids[first[j]] != ids[a] and D[first[j]] @ D[b] > math.cos(math.pi / 4)))
         return tuple(out)
 
+    @cached_property
+    def unpainted_bounds(self) -> dict[int, np.ndarray]:
+        """Bounds of road lanelets that the image shows as no line (``virtual``: an
+        intersection's connectors), by line id: their points (K,3) every ``spacing`` m. The
+        image shows such a bound only as an edge of the drivable classes — of the "direct" area
+        where the route takes that lanelet (:meth:`ways_ahead`)."""
+        ids = {b for ll in self.map.road_lanelets for b in (ll.left, ll.right)}
+        return {i: resample_polyline(self.map.lines[i].points, self.spacing) for i in sorted(ids)
+                if not self.map.lines[i].visible and len(self.map.lines[i].points) >= 2}
+
+    def ways_ahead(self, lane: int, depth: int = 2) -> tuple[np.ndarray, ...]:
+        """The unpainted bounds along each way a car in road lanelet ``lane`` (its position in
+        ``map.road_lanelets``) can take through ``depth`` more lanelets (:attr:`lane_successors`):
+        one (K,3) array of :attr:`unpainted_bounds` points per distinct way, ways along painted
+        lines only left out (empty tuple: none). Before a junction, one per branch."""
+        cache = self.__dict__.setdefault("_ways_ahead", {})
+        if (lane, depth) in cache:
+            return cache[(lane, depth)]
+        lanelets, bounds = self.map.road_lanelets, self.unpainted_bounds
+        paths = [[lane]]
+        for _ in range(depth):
+            paths = [p + [b] for p in paths for b in self.lane_successors[p[-1]]] + [
+                p for p in paths if not self.lane_successors[p[-1]]]
+        ways, seen = [], set()
+        for p in paths:
+            key = tuple(sorted({b for q in p for b in (lanelets[q].left, lanelets[q].right) if b in bounds}))
+            if key and key not in seen:
+                seen.add(key)
+                ways.append(np.concatenate([bounds[b] for b in key]))
+        cache[(lane, depth)] = out = tuple(ways)
+        return out
+
     def on_road(self, T_world_vehicle, max_offset: float = 1.0, max_angle_deg: float = 30.0) -> bool:
         """Whether the vehicle stands in a road lanelet and heads its way: some lanelet centre
         point lies within its half width + ``max_offset`` m (horizontally) of the vehicle and
