@@ -326,18 +326,23 @@ def localize_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, backen
               show_default=True, help="search: global pose search, then the local solver; local: the paper's "
                                       "solver from the start alone.")
 @click.option("--no-ground", is_flag=True, help="Lane borders only, as the paper's Table I (no road-plane factor).")
+@click.option("--no-route-bounds", is_flag=True,
+              help="The map's visible lane borders only, as the paper's Table I: not also the unpainted bounds "
+                   "of the way ahead (a junction's connectors, which the image shows as edges of the direct "
+                   "drivable area).")
 @click.option("--seed", default=0, show_default=True, help="Seed of the starts and of the oracle's errors.")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as one JSON object.")
 @threads_option
 def single_frame_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, noise, trials, frames, method,
-                     no_ground, seed, as_json) -> None:
+                     no_ground, no_route_bounds, seed, as_json) -> None:
     """Single-image localization trials (the paper's Table I) on any sequence.
 
     \b
     Each trial starts from a ground-truth pose perturbed by --noise and localizes that one
     image in the map (lane borders; the road plane unless --no-ground). Prints the success
     rate (final |lat| < 0.5 m and |yaw| < 2.5 deg), the mean errors of the successes per axis,
-    and the median time per trial. The paper's protocol: --method local --no-ground.
+    and the median time per trial. The paper's protocol: --method local --no-ground
+    --no-route-bounds.
     """
     import json
 
@@ -345,7 +350,7 @@ def single_frame_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, no
 
     opts = SingleFrameOptions(sequence, perception_source(oracle, checkpoint), noise[0], noise[1], map_path=map_path,
                               origin=origin, costmap=costmap, trials=trials, seed=seed, method=method.lower(),
-                              ground=not no_ground, frames=frames)
+                              ground=not no_ground, frames=frames, route_bounds=not no_route_bounds)
     r = single_frame_job(opts, progress=not as_json)
     if as_json:
         click.echo(json.dumps(r))

@@ -184,7 +184,8 @@ def file_digest(path: Path) -> str:
 
 def table1_rows(frames: list[tuple[np.ndarray, Any]], index, camera, noise, trials: int, seed: int,
                 progress: bool = True) -> tuple[list[dict], list[dict]]:
-    """Table I over ``frames`` ((T_gt, PerceptionOutput) pairs), D and D+ from the same starts.
+    """Table I over ``frames`` ((T_gt, PerceptionOutput) pairs), D and D+ from the same starts,
+    by the paper's protocol: the local solver on the map's visible lane borders alone.
 
     Returns (rows, trials): rows as in ``report.json["table1"]``; one dict per trial with the
     ground truth, start and final poses (flattened 4×4, row-major) for an outside check.
@@ -192,8 +193,9 @@ def table1_rows(frames: list[tuple[np.ndarray, Any]], index, camera, noise, tria
     rows, log = [], []
     for r, (nm, nd) in enumerate(noise):
         for costmap in ("d", "d+"):
-            row = single_frame_trials(frames, index, camera, LocalizerConfig(costmap=costmap), nm, nd,
-                                      trials, seed=seed + r, progress=progress, log=log)
+            cfg = LocalizerConfig(costmap=costmap, route_bounds=False)
+            row = single_frame_trials(frames, index, camera, cfg, nm, nd, trials, seed=seed + r, progress=progress,
+                                      log=log)
             rows.append(row.as_dict())
     return rows, log
 

@@ -121,12 +121,13 @@ class SingleFrameOptions:
     method: str = "search"
     ground: bool = True
     frames: int | None = None         # images the trials cycle through (default: min(trials, len))
+    route_bounds: bool = True         # also the way ahead's unpainted bounds (LocalizerConfig.route_bounds)
 
 
 def single_frame_job(opts: SingleFrameOptions, progress: bool = False) -> dict:
     """Table I on one Lyft-format sequence: read it and its map, perceive evenly spaced frames,
     run the trials. Returns the summary (the :class:`TrialSummary` fields, ``method``,
-    ``ground``, ``frames``, ``median_seconds`` per trial).
+    ``ground``, ``route_bounds``, ``frames``, ``median_seconds`` per trial).
 
     Raises:
         InputError: bad sequence, map or checkpoint, a sequence without ground-truth poses,
@@ -159,11 +160,12 @@ def single_frame_job(opts: SingleFrameOptions, progress: bool = False) -> dict:
     ks = sorted(set(np.linspace(0, len(seq) - 1, n).round().astype(int).tolist()))
     frames = [(seq.T_world_vehicle[k], perceive(k, seq.images[k]))
               for k in tqdm(ks, desc="perception", unit="frame", disable=not progress, leave=False)]
-    cfg = LocalizerConfig(costmap=opts.costmap.lower())
+    cfg = LocalizerConfig(costmap=opts.costmap.lower(), route_bounds=opts.route_bounds)
     seconds: list[float] = []
     row = single_frame_trials(frames, index, seq.camera, cfg, opts.noise_m, opts.noise_deg, opts.trials,
                               seed=opts.seed, progress=progress, method=opts.method, ground=opts.ground,
                               seconds=seconds)
-    return {**row.as_dict(), "method": opts.method, "ground": opts.ground, "frames": len(frames),
+    return {**row.as_dict(), "method": opts.method, "ground": opts.ground, "route_bounds": opts.route_bounds,
+            "frames": len(frames),
             "perception": "oracle" if oracle else str(opts.perception),
             "median_seconds": float(np.median(seconds))}
