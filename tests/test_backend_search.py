@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from sparseloc.backend.factors import ground_error, lane_border_error
-from sparseloc.backend.localizer import LocalizerConfig, best_way, in_view, localize_single_frame
+from sparseloc.backend.localizer import LocalizerConfig, localize_single_frame
+from sparseloc.backend.ways import best_way, in_view
 from sparseloc.backend.occlusion import on_road
 from sparseloc.backend.search import (
     SearchConfig,

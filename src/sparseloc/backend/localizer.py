@@ -32,6 +32,7 @@ from .factors import (
     wheel_odometry_factor,
 )
 from .occlusion import on_road
+from .ways import best_way, in_view
 
 # Standard deviations of a prior pose as a GNSS receiver gives it: [roll, pitch, yaw] rad, [x, y, z] m.
 DEFAULT_PRIOR_SIGMA = np.array([np.radians(1.0), np.radians(1.0), np.radians(3.0), 1.0, 1.0, 0.3])
@@ -492,43 +493,6 @@ def road_surface_factor(index: MapIndex, cfg: LocalizerConfig, key: int, guess: 
     return ground_factor(key, plane[0], plane[1], np.asarray(cfg.ground_sigma, dtype=float))
 
 
-def in_view(points: np.ndarray, camera: PinholeCamera, T_world_vehicle, config: LocalizerConfig) -> np.ndarray:
-    """(K,) bool: which of the (K,3) world points the pose sees as :meth:`MapIndex.visible` sees
-    border points: in front, ``config.image_margin`` px inside the image, within
-    ``config.border_range`` m (horizontally) of the camera."""
-    T = as_matrix(T_world_vehicle)
-    if not len(points):
-        return np.zeros(0, bool)
-    c = camera.T_world_camera(T)[:2, 3]
-    return (camera.project(points, T, margin=config.image_margin).valid
-            & (np.linalg.norm(points[:, :2] - c, axis=1) <= config.border_range))
-
-
-def best_way(hd_index: MapIndex, camera: PinholeCamera, T_world_vehicle, points: np.ndarray, cm,
-             sigma: float, config: LocalizerConfig) -> np.ndarray:
-    """The unpainted bounds (K,3) of the way ahead (:meth:`MapIndex.ways_ahead` of the lanelet
-    the pose stands in) that fits the cost map best together with the visible border ``points``
-    (M,3): least mean robust cost (:func:`~sparseloc.backend.factors.lane_border_error`) over
-    both, each way's points :func:`in_view`. At a junction the image's direct area follows one
-    branch, the route's. None in view, or no lanelet: an empty array."""
-    T = as_matrix(T_world_vehicle)
-    best, best_cost = np.zeros((0, 3)), np.inf
-    lane = int(hd_index.lanelets_at(T[None])[0])
-    if lane < 0:
-        return best
-    r, _ = lane_border_error(as_pose3(T), points, camera, cm, cm.cap, sigma, config.lane_cauchy_k)
-    base = float(np.sum(r**2))
-    for P in hd_index.ways_ahead(lane):
-        seen = in_view(P, camera, T, config)
-        if not seen.any():
-            continue
-        rw, _ = lane_border_error(as_pose3(T), P[seen], camera, cm, cm.cap, sigma, config.lane_cauchy_k)
-        cost = (base + float(np.sum(rw**2))) / (len(points) + int(seen.sum()))
-        if cost < best_cost:
-            best, best_cost = P, cost
-    return best
-
-
 def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception: PerceptionOutput,
                           T_init, config: LocalizerConfig = LocalizerConfig(),
                           max_iterations: int = 30,
@@ -544,8 +508,9 @@ def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception:
     initial pose keeps the unobserved direction (longitudinal on a straight road) from drifting;
     ``prior_sigma`` (6,) [ω rad, v m] replaces it when the start's uncertainty is known.
     With ``config.route_bounds`` each stage also fits the unpainted bounds of the way ahead that
-    fits best at the start (:func:`best_way`, on the first stage's cost map). The last stage drops the border points the image hides from the pose the earlier ones found
-    (the pose graph's occlusion filter, ``config.occlusion_px``; 0: keep all): from the start,
+    fits best at the start (:func:`~sparseloc.backend.ways.best_way`, on the first stage's cost
+    map). The last stage drops the border points the image hides from the pose the earlier ones
+    found (the pose graph's occlusion filter, ``config.occlusion_px``; 0: keep all): from the start,
     metres and degrees off, the road projects elsewhere and the filter would drop true borders
     (tuning drive 11, oracle, ±1 m/±7.5°, no road plane: 48 % with no filter, 38.5 % filtering
     every stage, 47 % the last).
@@ -600,5 +565,4 @@ def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception:
     return T.matrix(), float(np.sum(r**2)), len(pts)
 
 
-__all__ = ["DEFAULT_PRIOR_SIGMA", "Localizer", "LocalizerConfig", "PoseEstimate", "localize_single_frame",
-           "best_way", "in_view"]
+__all__ = ["DEFAULT_PRIOR_SIGMA", "Localizer", "LocalizerConfig", "PoseEstimate", "localize_single_frame"]

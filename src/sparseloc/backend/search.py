@@ -21,6 +21,11 @@ lanelet's centre line direct and the other lanes' centre lines in view alternati
 ``SearchConfig.lane_weight`` adds it to the ranking (the
 start's search and the lane check of ``sparseloc.run`` use it; single images gain nothing from it).
 
+At a junction the map's painted lines end and the image's clearest lines are the edges of the
+direct area along the route's connector, whose bounds the map has unpainted: with
+``LocalizerConfig.route_bounds`` each pose is also scored on the way ahead that fits best
+(:func:`border_fit`, :meth:`MapIndex.ways_ahead`).
+
 With ``ground`` every hypothesis is put on the map's road plane (height above it 0, body axis
 along its normal, heading kept), which fixes height, pitch and roll from the map.
 
@@ -259,7 +264,7 @@ def border_fit(points: np.ndarray, T_world_vehicle: np.ndarray, camera: PinholeC
     (:meth:`MapIndex.ways_ahead` of the lanelet each pose stands in): per pose the way in view of
     least mean cost over its points and the border points together (even where that is more
     than the border points' alone: the image shows the route's way), as
-    :func:`~sparseloc.backend.localizer.way_in_view` chooses it for one pose. Returns (mean
+    :func:`~sparseloc.backend.ways.best_way` chooses it for one pose. Returns (mean
     (H,), count (H,)), the mean NaN where a pose sees no point."""
     T = np.asarray(T_world_vehicle, dtype=float).reshape(-1, 4, 4)
     args = (camera, cm, sigma, config.lane_cauchy_k, config.border_range, config.image_margin)
