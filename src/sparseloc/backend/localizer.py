@@ -178,9 +178,9 @@ ADDITIONS: dict[str, dict] = {
     "border-weights": {"effective_points": None},      # border points weighed as 2 independent ones
     "cauchy-3sigma": {"lane_cauchy_k": 1.0,            # Cauchy scale 3 sigma; the paper's
                       "light_cauchy_k": 1.0},          # rho(x) = log(1 + x) is 1 sigma
+    "route-bounds": {"route_bounds": False},           # single images fit the way ahead's unpainted bounds
     "distance-only-costmap": {"costmap_config": {"combine": "dist_plus_prob"}},
                                                        # D+ without the probability weighting
-    "route-bounds": {"route_bounds": False},           # single images fit the way ahead's unpainted bounds
 }
 
 
