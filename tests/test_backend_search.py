@@ -68,7 +68,7 @@ def _junction_frames(seq, index, config, min_points=20):
         lane = int(index.lanelets_at(T[None])[0])
         vis = index.visible(T, seq.camera, max_range=config.border_range, margin=config.image_margin)
         ways = index.ways_ahead(lane) if lane >= 0 else ()
-        if (vis.depth < 15).sum() < 40 and any(in_view(P, seq.camera, T, config).sum() >= min_points for P in ways):
+        if (vis.depth < 15).sum() < 40 and any(in_view(P, seq.camera, T, config)[0].sum() >= min_points for P in ways):
             out.append(k)
     return out
 

@@ -540,8 +540,8 @@ def localize_single_frame(hd_index: MapIndex, camera: PinholeCamera, perception:
         if cfg.route_bounds:
             if stage == 0:
                 way = best_way(hd_index, camera, T, pts, cm, sig, cfg)
-            seen = in_view(way, camera, T, cfg)
-            pts, uv = np.concatenate([pts, way[seen]]), np.concatenate([uv, camera.project(way[seen], T).uv])
+            seen, way_uv = in_view(way, camera, T, cfg)
+            pts, uv = np.concatenate([pts, way[seen]]), np.concatenate([uv, way_uv[seen]])
         if cfg.occlusion_px > 0 and stage == len(stages) - 1:
             pts = pts[on_road(uv, perception, cfg.occlusion_px)]
             if not len(pts):

@@ -21,16 +21,17 @@ if TYPE_CHECKING:
     from .localizer import LocalizerConfig
 
 
-def in_view(points: np.ndarray, camera: PinholeCamera, T_world_vehicle, config: LocalizerConfig) -> np.ndarray:
-    """(K,) bool: which of the (K,3) world points the pose sees as :meth:`MapIndex.visible` sees
-    border points: in front, ``config.image_margin`` px inside the image, within
-    ``config.border_range`` m (horizontally) of the camera."""
+def in_view(points: np.ndarray, camera: PinholeCamera, T_world_vehicle,
+            config: LocalizerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Which of the (K,3) world points the pose sees as :meth:`MapIndex.visible` sees border
+    points — in front, ``config.image_margin`` px inside the image, within ``config.border_range``
+    m (horizontally) of the camera — (K,) bool, and their pixels (K,2)."""
     T = as_matrix(T_world_vehicle)
     if not len(points):
-        return np.zeros(0, bool)
+        return np.zeros(0, bool), np.zeros((0, 2))
     c = camera.T_world_camera(T)[:2, 3]
-    return (camera.project(points, T, margin=config.image_margin).valid
-            & (np.linalg.norm(points[:, :2] - c, axis=1) <= config.border_range))
+    proj = camera.project(points, T, margin=config.image_margin)
+    return proj.valid & (np.linalg.norm(points[:, :2] - c, axis=1) <= config.border_range), proj.uv
 
 
 def best_way(hd_index: MapIndex, camera: PinholeCamera, T_world_vehicle, points: np.ndarray, cm,
@@ -48,7 +49,7 @@ def best_way(hd_index: MapIndex, camera: PinholeCamera, T_world_vehicle, points:
     r, _ = lane_border_error(as_pose3(T), points, camera, cm, cm.cap, sigma, config.lane_cauchy_k)
     base = float(np.sum(r**2))
     for P in hd_index.ways_ahead(lane):
-        seen = in_view(P, camera, T, config)
+        seen, _ = in_view(P, camera, T, config)
         if not seen.any():
             continue
         rw, _ = lane_border_error(as_pose3(T), P[seen], camera, cm, cm.cap, sigma, config.lane_cauchy_k)
