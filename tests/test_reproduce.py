@@ -9,9 +9,10 @@ import pytest
 
 from sparseloc.experiments.reproduce import (TABLE2_ROWS, ReproduceConfig, StageCache, Stages, code_digest,
                                              read_trials_csv, reproduce)
+from sparseloc.experiments.single_frame import paired_differences
 from sparseloc.perception import DEFAULT_CHECKPOINT
 
-pytestmark = pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no shipped checkpoint")
+needs_checkpoint = pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no shipped checkpoint")
 
 CFG = ReproduceConfig(seed=5, length_km=0.12, heldout_images=6, trials=6, noise=((0.5, 2.5), (1.0, 7.5)))
 
@@ -24,6 +25,7 @@ def run(tmp_path_factory):
     return out, rep, logs
 
 
+@needs_checkpoint
 def test_report_has_the_documented_keys(run):
     out, rep, _ = run
     on_disk = json.loads((out / "report.json").read_text())
@@ -41,6 +43,7 @@ def test_report_has_the_documented_keys(run):
         assert f"]({name})" in (out / "report.md").read_text()
 
 
+@needs_checkpoint
 def test_ablation_goes_from_the_paper_to_the_default_one_addition_at_a_time(run):
     from sparseloc.backend import ADDITIONS
 
@@ -65,6 +68,7 @@ def test_ablation_goes_from_the_paper_to_the_default_one_addition_at_a_time(run)
     assert combine["default, combine=dist"]["mae"] == rep["table2"]["D+"]["mae"]
 
 
+@needs_checkpoint
 def test_table2_recomputed_with_evo(run):
     """Every Table II number from the saved TUM files with evo's file reader and Lie algebra."""
     from evo.core import lie_algebra, metrics, sync, transformations
@@ -90,6 +94,43 @@ def test_table2_recomputed_with_evo(run):
         assert ape.get_statistic(metrics.StatisticsType.rmse) == pytest.approx(ours, rel=1e-5)
 
 
+@needs_checkpoint
+def test_table1_paired_differences_agree_with_the_rows(run):
+    """report.json's D+ − D per noise level is the rows' rate difference, from the same trials."""
+    out, rep, _ = run
+    rate = {(r["noise_m"], r["costmap"]): r["success_rate"] for r in rep["table1"]}
+    assert [(p["noise_m"], p["noise_deg"]) for p in rep["table1_paired"]] == [tuple(n) for n in CFG.noise]
+    for p in rep["table1_paired"]:
+        assert p["trials"] == CFG.trials
+        assert p["diff"] == pytest.approx(rate[(p["noise_m"], "D+")] - rate[(p["noise_m"], "D")])
+        assert p["dplus_only"] - p["d_only"] == round(p["diff"] * CFG.trials)
+    assert "D+ − D, points" in (out / "report.md").read_text()
+
+
+def test_paired_difference_is_mcnemars_and_scipys_standard_error():
+    """The paired SE from the discordant counts (McNemar's variance) and from scipy's sem of the
+    per-trial differences; the trial order does not matter; unpaired logs are refused."""
+    from scipy import stats
+
+    rng = np.random.default_rng(3)
+    n = 150
+    d_ok = rng.random(n) < 0.55
+    dp_ok = np.where(rng.random(n) < 0.8, d_ok, rng.random(n) < 0.7)   # correlated outcomes
+    log = [{"noise_m": 0.75, "noise_deg": 5.0, "costmap": c, "trial": i, "success": bool(ok[i])}
+           for c, ok in (("D", d_ok), ("D+", dp_ok)) for i in range(n)]
+    rng.shuffle(log)
+    (p,) = paired_differences(log)
+    b, c = int(np.sum(dp_ok & ~d_ok)), int(np.sum(d_ok & ~dp_ok))
+    assert (p.dplus_only, p.d_only, p.trials) == (b, c, n)
+    assert p.diff == pytest.approx((b - c) / n)
+    assert p.se == pytest.approx(np.sqrt((b + c - (b - c) ** 2 / n) / (n * (n - 1))))
+    assert p.se == pytest.approx(stats.sem(dp_ok.astype(float) - d_ok.astype(float)))
+    assert p.se < p.se_unpaired
+    with pytest.raises(ValueError, match="same trials"):
+        paired_differences([t for t in log if not (t["costmap"] == "D" and t["trial"] == 7)])
+
+
+@needs_checkpoint
 def test_table1_recomputed_from_saved_trials(run):
     """Success rates and mean errors from the saved poses, with scipy's rotations."""
     from scipy.spatial.transform import Rotation
@@ -118,6 +159,7 @@ def test_table1_recomputed_from_saved_trials(run):
                 assert row[c] == pytest.approx(mean[i], rel=1e-5, abs=1e-7)
 
 
+@needs_checkpoint
 def test_rerun_reuses_every_stage(run):
     out, rep, _ = run
     logs: list[str] = []
@@ -127,6 +169,7 @@ def test_rerun_reuses_every_stage(run):
     assert rep2["table1"] == rep["table1"] and rep2["table2"] == rep["table2"]
 
 
+@needs_checkpoint
 def test_missing_checkpoint_is_a_clear_error(tmp_path):
     from sparseloc.errors import InputError
 
@@ -134,6 +177,7 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path):
         reproduce(tmp_path, ReproduceConfig(checkpoint=str(tmp_path / "nope.pt")), progress=False, log=lambda s: None)
 
 
+@needs_checkpoint
 def test_a_stage_recomputes_when_a_source_byte_changes(tmp_path):
     """The stage cache is keyed on the code: a copy of the package with one byte changed has
     another digest, and a stage cached under the old one runs again (and only then)."""

@@ -48,7 +48,7 @@ from ..sim.oracle import OraclePerception
 from ..sim.pipeline import simulate_drive_dataset, simulate_perception_dataset
 from .figures import FramePanel, plot_reprojection, plot_softmax_vs_evidential
 from .ablation import ablation_markdown, ablation_rows, run_of, unique_configs
-from .single_frame import SUCCESS_LAT_M, SUCCESS_YAW_DEG, single_frame_trials
+from .single_frame import SUCCESS_LAT_M, SUCCESS_YAW_DEG, paired_differences, single_frame_trials
 
 # the paper (§7), for the report.
 PAPER_TABLE1 = [
@@ -249,6 +249,16 @@ def table1_markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def table1_paired_markdown(rows: list[dict]) -> str:
+    """D+ − D per noise level (``report.json["table1_paired"]``), in points of success rate."""
+    lines = ["| noise (m / °) | D+ − D, points | paired SE | SE of two independent rates | only D+ solved | only D solved |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| ±{r['noise_m']:g} / ±{r['noise_deg']:g} | {100 * r['diff']:+.1f} | {100 * r['se']:.1f} | "
+                     f"{100 * r['se_unpaired']:.1f} | {r['dplus_only']} | {r['d_only']} |")
+    return "\n".join(lines)
+
+
 def table2_markdown(table2: dict) -> str:
     lines = ["| | " + " | ".join(f"{c} {'°' if c in ('yaw', 'pitch', 'roll') else 'm'}" for c in COMPONENTS) + " |",
              "|---|" + "---|" * len(COMPONENTS)]
@@ -285,6 +295,9 @@ def write_report(out: Path, report: dict) -> Path:
           f"{cfg['trials']} trials per row; success: |lat| < {SUCCESS_LAT_M} m and |yaw| < {SUCCESS_YAW_DEG}°; "
           "errors are means over successes. Paper values in parentheses.", "",
           table1_markdown(report["table1"]), "",
+          *(["D+ against D over the same starts (each trial relocalizes one image from one start with "
+             "both cost maps; the paired standard error is that of the per-trial differences):", "",
+             table1_paired_markdown(report["table1_paired"]), ""] if report.get("table1_paired") else []),
           "## Table II — pose graph over the drive", "",
           "D+ and D: the network's perception with the uncertainty cost map (D+) or the arg-max "
           "borders (D); odometry: dead reckoning; oracle: the simulator's degraded ground truth as "
@@ -445,6 +458,7 @@ def reproduce(out: str | Path, config: ReproduceConfig = ReproduceConfig(), prog
         "checkpoint": str(ckpt),
         "drive": {"length_km": manifest["length_km"], "frames": manifest["frames"], "seed": manifest["seed"]},
         "table1": json.loads((out / "table1.json").read_text()),
+        "table1_paired": [p.as_dict() for p in paired_differences(read_trials_csv(out / "table1_trials.csv"))],
         "table2": table2,
         "calibration": cal,
         "ablation": json.loads((out / "ablation.json").read_text()) if abl_rows else [],

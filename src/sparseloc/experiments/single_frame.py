@@ -106,6 +106,68 @@ def single_frame_trials(frames, index, camera, config: LocalizerConfig, noise_m:
 
 
 @dataclass(frozen=True)
+class PairedDifference:
+    """D+'s success rate minus D's over the same starts (one Table I noise level).
+
+    Both cost maps relocalize the same images from the same perturbed starts, so each trial
+    gives a pair of outcomes; the difference's standard error is that of the mean of the
+    per-trial differences d_i = s_i(D+) − s_i(D) ∈ {−1, 0, 1}: ``se = std(d, ddof=1) / √n``.
+    Trials both solve (or both miss) add nothing to it, which makes it smaller than the error of
+    two independent rates, √(p₁(1−p₁)/n + p₂(1−p₂)/n), whenever the outcomes are correlated.
+
+    Attributes:
+        noise_m, noise_deg: the noise level.
+        trials: n.
+        diff: mean of d (a fraction; ×100 for points).
+        se: its paired standard error.
+        se_unpaired: the two-independent-rates error, for comparison.
+        dplus_only, d_only: trials only D+ (only D) solved.
+    """
+
+    noise_m: float
+    noise_deg: float
+    trials: int
+    diff: float
+    se: float
+    se_unpaired: float
+    dplus_only: int
+    d_only: int
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def paired_differences(trials: list[dict]) -> list[PairedDifference]:
+    """:class:`PairedDifference` per noise level of a Table I trial log (dicts with ``noise_m``,
+    ``noise_deg``, ``costmap`` "D+" / "D", ``trial`` and ``success``, as
+    :func:`single_frame_trials` logs them and ``table1_trials.csv`` stores them), in the order
+    the noise levels first appear.
+
+    Raises:
+        ValueError: a noise level whose D+ and D trials are not the same trial numbers.
+    """
+    levels: dict[tuple[float, float], dict[str, dict[int, bool]]] = {}
+    for t in trials:
+        key = (float(t["noise_m"]), float(t["noise_deg"]))
+        levels.setdefault(key, {"D+": {}, "D": {}})[t["costmap"]][int(t["trial"])] = bool(t["success"])
+    out = []
+    for (nm, nd), by in levels.items():
+        if set(by["D+"]) != set(by["D"]) or not by["D"]:
+            raise ValueError(f"Table I trials at ±{nm:g} m/±{nd:g}°: D+ and D need the same trials "
+                             f"(D+ {len(by['D+'])}, D {len(by['D'])})")
+        ids = sorted(by["D"])
+        a = np.array([by["D+"][i] for i in ids], float)
+        b = np.array([by["D"][i] for i in ids], float)
+        d, n = a - b, len(ids)
+        se = float(np.std(d, ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
+        pa, pb = a.mean(), b.mean()
+        out.append(PairedDifference(nm, nd, n, float(d.mean()), se,
+                                    float(np.sqrt((pa * (1 - pa) + pb * (1 - pb)) / n)),
+                                    int(np.sum(d > 0)), int(np.sum(d < 0))))
+    return out
+
+
+@dataclass(frozen=True)
 class SingleFrameOptions:
     """What ``sparseloc single-frame`` is asked for (see its ``--help``)."""
 
