@@ -226,7 +226,7 @@ def test_the_ways_unpainted_bounds_place_single_images_at_junctions(drive):
 def test_single_frame_command_reports_what_an_independent_loop_measures(drive, tmp_path):
     """`sparseloc single-frame --json` with the paper's protocol (local solver, no road plane, the
     map's visible borders alone) against a loop written here: the same starts, the success
-    counted from the poses."""
+    counted from the poses; with --compare D from the same starts and the per-trial pairs."""
     from click.testing import CliRunner
 
     from sparseloc.cli import main
@@ -234,28 +234,36 @@ def test_single_frame_command_reports_what_an_independent_loop_measures(drive, t
     seq, _, index = drive
     r = CliRunner().invoke(main, ["single-frame", "--sequence", str(seq.root), "--oracle", "--noise", "0.5", "2.5",
                                   "--trials", "12", "--frames", "6", "--method", "local", "--no-ground",
-                                  "--no-route-bounds", "--seed", "4", "--json", "--threads", "1"])
+                                  "--no-route-bounds", "--compare", "--seed", "4", "--json", "--threads", "1"])
     assert r.exit_code == 0, r.output
     got = json.loads(r.output.strip().splitlines()[-1])
     ks = sorted(set(np.linspace(0, len(seq) - 1, 6).round().astype(int).tolist()))
     orc = OraclePerception(seq, index, seed=4)
     per = {k: orc(k, seq.images[k]) for k in ks}
     D = perturbations(12, 0.5, 2.5, seed=4)
-    good, lat = [], []
-    for i in range(12):
-        k = ks[i % len(ks)]
-        T, _, _ = localize_single_frame(index, seq.camera, per[k], seq.T_world_vehicle[k] @ D[i],
-                                        LocalizerConfig(route_bounds=False), prior_sigma=prior_sigma_for(0.5, 2.5))
-        e = np.linalg.inv(seq.T_world_vehicle[k]) @ T
-        yaw = np.degrees(np.arctan2(e[1, 0], e[0, 0]))
-        good.append(abs(e[1, 3]) < 0.5 and abs(yaw) < 2.5)
-        if good[-1]:
-            lat.append(abs(e[1, 3]))
+    good, lat = {"d+": [], "d": []}, []
+    for costmap in good:
+        for i in range(12):
+            k = ks[i % len(ks)]
+            T, _, _ = localize_single_frame(index, seq.camera, per[k], seq.T_world_vehicle[k] @ D[i],
+                                            LocalizerConfig(costmap=costmap, route_bounds=False),
+                                            prior_sigma=prior_sigma_for(0.5, 2.5))
+            e = np.linalg.inv(seq.T_world_vehicle[k]) @ T
+            yaw = np.degrees(np.arctan2(e[1, 0], e[0, 0]))
+            good[costmap].append(abs(e[1, 3]) < 0.5 and abs(yaw) < 2.5)
+            if good[costmap][-1] and costmap == "d+":
+                lat.append(abs(e[1, 3]))
     assert got["frames"] == len(ks) and got["trials"] == 12 and got["method"] == "local" and not got["ground"]
     assert not got["route_bounds"]
-    assert got["success_rate"] == pytest.approx(np.mean(good))
+    assert got["success_rate"] == pytest.approx(np.mean(good["d+"]))
     assert got["lat"] == pytest.approx(np.mean(lat), rel=1e-6)
     assert got["median_seconds"] > 0
+    assert got["costmap"] == "D+" and got["other"]["costmap"] == "D"
+    assert got["other"]["success_rate"] == pytest.approx(np.mean(good["d"]))
+    pairs = np.array(good["d+"], float) - np.array(good["d"], float)
+    assert got["paired"]["diff"] == pytest.approx(pairs.mean())
+    assert (got["paired"]["dplus_only"], got["paired"]["d_only"]) == (int(np.sum(pairs > 0)), int(np.sum(pairs < 0)))
+    assert got["paired"]["se"] == pytest.approx(pairs.std(ddof=1) / np.sqrt(12))
 
 
 @pytest.mark.parametrize("args, message", [

@@ -330,11 +330,14 @@ def localize_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, backen
               help="The map's visible lane borders only, as the paper's Table I: not also the unpainted bounds "
                    "of the way ahead (a junction's connectors, which the image shows as edges of the direct "
                    "drivable area).")
+@click.option("--compare", is_flag=True,
+              help="Also run the other cost map (D against D+) from the same starts on the same perception, "
+                   "and print D+ − D in points with its paired standard error.")
 @click.option("--seed", default=0, show_default=True, help="Seed of the starts and of the oracle's errors.")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as one JSON object.")
 @threads_option
 def single_frame_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, noise, trials, frames, method,
-                     no_ground, no_route_bounds, seed, as_json) -> None:
+                     no_ground, no_route_bounds, compare, seed, as_json) -> None:
     """Single-image localization trials (the paper's Table I) on any sequence.
 
     \b
@@ -350,17 +353,25 @@ def single_frame_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, no
 
     opts = SingleFrameOptions(sequence, perception_source(oracle, checkpoint), noise[0], noise[1], map_path=map_path,
                               origin=origin, costmap=costmap, trials=trials, seed=seed, method=method.lower(),
-                              ground=not no_ground, frames=frames, route_bounds=not no_route_bounds)
+                              ground=not no_ground, frames=frames, route_bounds=not no_route_bounds,
+                              compare=compare)
     r = single_frame_job(opts, progress=not as_json)
     if as_json:
         click.echo(json.dumps(r))
         return
-    click.echo(f"±{r['noise_m']:g} m / ±{r['noise_deg']:g} deg  {r['costmap']}  {r['method']}"
-               f"{'' if r['ground'] else ' (no ground)'}: success {100 * r['success_rate']:.1f} % of "
-               f"{r['trials']} trials over {r['frames']} frames")
-    click.echo(f"mean error of the successes: lat {r['lat']:.3f} m  z {r['z']:.3f} m  yaw {r['yaw']:.3f} deg  "
-               f"pitch {r['pitch']:.3f} deg  roll {r['roll']:.3f} deg")
-    click.echo(f"median time per trial: {1000 * r['median_seconds']:.0f} ms")
+    for row in [r] + ([r["other"]] if compare else []):
+        click.echo(f"±{r['noise_m']:g} m / ±{r['noise_deg']:g} deg  {row['costmap']}  {r['method']}"
+                   f"{'' if r['ground'] else ' (no ground)'}: success {100 * row['success_rate']:.1f} % of "
+                   f"{r['trials']} trials over {r['frames']} frames")
+        click.echo(f"mean error of the successes: lat {row['lat']:.3f} m  z {row['z']:.3f} m  yaw {row['yaw']:.3f} "
+                   f"deg  pitch {row['pitch']:.3f} deg  roll {row['roll']:.3f} deg")
+    if compare:
+        p = r["paired"]
+        click.echo(f"D+ − D over the same starts: {100 * p['diff']:+.1f} points ± {100 * p['se']:.1f} (paired "
+                   f"standard error; two independent rates: ± {100 * p['se_unpaired']:.1f}); only D+ solved "
+                   f"{p['dplus_only']}, only D {p['d_only']}")
+    click.echo(f"median time per trial{' (' + r['costmap'] + ')' if compare else ''}: "
+               f"{1000 * r['median_seconds']:.0f} ms")
 
 
 def _reproduce(out, quick, seed, checkpoint, ablation: bool = True) -> None:
@@ -371,6 +382,7 @@ def _reproduce(out, quick, seed, checkpoint, ablation: bool = True) -> None:
         calibration_markdown,
         reproduce,
         table1_markdown,
+        table1_paired_markdown,
         table2_markdown,
     )
 
@@ -380,6 +392,8 @@ def _reproduce(out, quick, seed, checkpoint, ablation: bool = True) -> None:
     rep = reproduce(Path(out), cfg, log=lambda s: click.echo(s, err=True))
     click.echo("\nTable I — single-image localization (paper in parentheses)\n")
     click.echo(table1_markdown(rep["table1"]))
+    click.echo("\nD+ against D over the same starts\n")
+    click.echo(table1_paired_markdown(rep["table1_paired"]))
     click.echo("\nTable II — pose graph over the drive\n")
     click.echo(table2_markdown(rep["table2"]))
     click.echo("\nCalibration (held-out perception set)\n")

@@ -184,12 +184,15 @@ class SingleFrameOptions:
     ground: bool = True
     frames: int | None = None         # images the trials cycle through (default: min(trials, len))
     route_bounds: bool = True         # also the way ahead's unpainted bounds (LocalizerConfig.route_bounds)
+    compare: bool = False             # also the other cost map from the same starts, and D+ − D
 
 
 def single_frame_job(opts: SingleFrameOptions, progress: bool = False) -> dict:
     """Table I on one Lyft-format sequence: read it and its map, perceive evenly spaced frames,
     run the trials. Returns the summary (the :class:`TrialSummary` fields, ``method``,
-    ``ground``, ``route_bounds``, ``frames``, ``median_seconds`` per trial).
+    ``ground``, ``route_bounds``, ``frames``, ``median_seconds`` per trial). With ``compare``
+    the other cost map runs from the same starts on the same perception: its row is ``other``
+    and D+ − D with its paired standard error ``paired`` (:class:`PairedDifference`).
 
     Raises:
         InputError: bad sequence, map or checkpoint, a sequence without ground-truth poses,
@@ -222,12 +225,21 @@ def single_frame_job(opts: SingleFrameOptions, progress: bool = False) -> dict:
     ks = sorted(set(np.linspace(0, len(seq) - 1, n).round().astype(int).tolist()))
     frames = [(seq.T_world_vehicle[k], perceive(k, seq.images[k]))
               for k in tqdm(ks, desc="perception", unit="frame", disable=not progress, leave=False)]
-    cfg = LocalizerConfig(costmap=opts.costmap.lower(), route_bounds=opts.route_bounds)
-    seconds: list[float] = []
-    row = single_frame_trials(frames, index, seq.camera, cfg, opts.noise_m, opts.noise_deg, opts.trials,
-                              seed=opts.seed, progress=progress, method=opts.method, ground=opts.ground,
-                              seconds=seconds)
-    return {**row.as_dict(), "method": opts.method, "ground": opts.ground, "route_bounds": opts.route_bounds,
-            "frames": len(frames),
-            "perception": "oracle" if oracle else str(opts.perception),
-            "median_seconds": float(np.median(seconds))}
+    kinds = [opts.costmap.lower()] + ([next(k for k in ("d+", "d") if k != opts.costmap.lower())]
+                                      if opts.compare else [])
+    rows, logs, seconds = [], [], []
+    for kind in kinds:
+        cfg = LocalizerConfig(costmap=kind, route_bounds=opts.route_bounds)
+        log: list[dict] = []
+        rows.append(single_frame_trials(frames, index, seq.camera, cfg, opts.noise_m, opts.noise_deg, opts.trials,
+                                        seed=opts.seed, progress=progress, method=opts.method, ground=opts.ground,
+                                        seconds=seconds if not logs else None, log=log))
+        logs.append(log)
+    out = {**rows[0].as_dict(), "method": opts.method, "ground": opts.ground, "route_bounds": opts.route_bounds,
+           "frames": len(frames),
+           "perception": "oracle" if oracle else str(opts.perception),
+           "median_seconds": float(np.median(seconds))}
+    if opts.compare:
+        out["other"] = rows[1].as_dict()
+        out["paired"] = paired_differences(logs[0] + logs[1])[0].as_dict()
+    return out
