@@ -78,7 +78,7 @@ class LocalizerConfig:
     relinearize_threshold: float = 0.005
     odometry_sigma: tuple[float, ...] | None = None   # per step [ω (3) rad, v (3) m]; None: from the data
     estimate_scale: bool = True      # estimate the wheel-odometry scale (tyre radius) online
-    scale_prior_sigma: float = 0.02  # prior on that scale around 1
+    scale_prior_sigma: float = 0.01  # prior on that scale around 1 (docs/backend.md, "The odometry scale's prior")
     estimate_yaw_bias: bool = False  # estimate the odometry's yaw-rate bias (rad/s) online
     yaw_bias_prior_sigma: float = float(np.radians(0.1))   # prior on it around 0, rad/s
     missing_odometry_sigma: tuple[float, ...] = (0.05, 0.05, 0.3, 5.0, 2.0, 0.5)   # a step without odometry
