@@ -59,18 +59,20 @@ def test_lane_check_sees_a_neighbouring_lane_and_not_the_true_one(drive):
 
 
 def test_a_teleport_is_repaired_and_a_clean_drive_is_left_alone(drive):
-    """4 m sideways in the odometry at frame 100: re-initialised within 5 s and back under 0.3 m;
-    the same drive without it: no re-initialisation."""
+    """4 m sideways in the odometry at frame 100: a lane race started and decided within 5 s, its
+    rival (a pose graph from the check's pose) kept, and from the decision on under 0.3 m (the
+    estimate the window's until then); the same drive without it: no re-initialisation."""
     seq, hd, index = drive
     cfg = LocalizerConfig()
     orc = OraclePerception(seq, index, seed=0)
     hit = localize_sequence(seq, hd, orc, cfg, progress=False, recovery=RecoveryConfig(), jump=(100, 0.0, 4.0))
     assert len(hit.reinitialisations) == 1
     r = hit.reinitialisations[0]
-    assert 100 <= r["frame"] and seq.timestamps[r["frame"]] - seq.timestamps[100] <= 5.0
+    assert 100 <= r["frame"] < r["decided_frame"] and "fitted the images better" in r["reason"]
+    assert seq.timestamps[r["decided_frame"]] - seq.timestamps[100] <= 5.0
     lat = np.abs(pose_error(seq.T_world_vehicle, hit.poses).lat)
-    assert lat[99] < 0.3 and lat[100] > 3.0                   # the teleport took the estimate a lane over
-    assert np.all(lat[r["frame"]:r["frame"] + 50] < 0.3)
+    assert lat[99] < 0.3 and np.all(lat[100:r["decided_frame"]] > 3.0)   # a lane over until the race is decided
+    assert np.all(lat[r["decided_frame"]:r["decided_frame"] + 50] < 0.3)
     clean = localize_sequence(seq, hd, OraclePerception(seq, index, seed=0), cfg, progress=False,
                               recovery=RecoveryConfig())
     assert clean.reinitialisations == ()
@@ -276,3 +278,45 @@ def test_localize_init_sigma_writes_the_kept_hypothesis_pose_graph_from_the_firs
                              progress=False, init_noise=gnss_noise(3.0, 10.0), search_start=True,
                              recovery=RecoveryConfig(check_every=0, hypotheses=alone))
     np.testing.assert_allclose(poses[:n, :3, 3], only.poses[:, :3, 3], atol=1e-4)
+
+
+class _Fixed:
+    """A stand-in localizer whose pose is a fixed offset (its x, m) at every step."""
+
+    def __init__(self, x: float):
+        self.x, self.camera, self.config, self.scale, self.yaw_bias = x, None, None, 1.0, 0.0
+
+    def step(self, timestamp, perception, odometry, odometry_sigma=None):
+        from sparseloc.backend.localizer import PoseEstimate
+        T = np.eye(4)
+        T[0, 3] = self.x
+        return PoseEstimate(timestamp, T, np.eye(6), 0, 0, 0.0, 0)
+
+
+
+@pytest.mark.parametrize("rival_fit, incumbent, dropped_at, kept", [
+    (0.0, (0.0, 0.0), 2, (2.0, 0.0)),      # 10 better per image: the window 30 behind at the third
+    (9.0, (0.0, 0.0), 8, (0.0, 0.0)),      # 1 better: 9 behind when the 8 s pass, the window kept
+    (9.0, None, 8, (2.0, 0.0)),            # without an incumbent the best is kept then
+])
+def test_a_lane_race_keeps_the_window_unless_the_rival_pulls_ahead_by_the_margin(monkeypatch, rival_fit, incumbent,
+                                                                                 dropped_at, kept):
+    """The window (x = 0) fits every image 10, the rival (x = 2 m) ``rival_fit``; margin 25, 8 s,
+    one image a second. With the window as incumbent it is the estimate until it is dropped."""
+    import sparseloc.backend.hypotheses as hyp
+
+    monkeypatch.setattr(hyp, "image_fit", lambda index, camera, perception, T, *a: np.where(
+        np.isclose(T[:, 0, 3], 0.0), 10.0, rival_fit))
+    w, r = (0.0, 0.0), (2.0, 0.0)
+    race = StartHypotheses({w: _Fixed(0.0), r: _Fixed(2.0)}, None, HypothesesConfig(margin=25.0, max_s=8.0),
+                           0.0, {w: 0.0, r: 0.0}, incumbent=incumbent)
+    xs = []
+    for k in range(12):
+        xs.append(race.step(float(k), object(), None).pose[0, 3])
+        if race.resolved:
+            break
+    assert k == dropped_at and race.best == kept
+    dropped = w if kept == r else r
+    assert race.dropped[dropped][0] == dropped_at
+    if incumbent is not None:       # the window's pose until the step that drops it
+        assert xs == [0.0] * dropped_at + [kept[0]]

@@ -5,10 +5,12 @@ Usage:
   python docs/scripts/recovery_experiments.py start --drive DIR [--lane-weight 1] [--seeds 20] [--frames 15]
       oracle perception; per seed of a 3 m / 10° start: the first pose's error after the
       searched start (right: |lat| < 0.5 m and |yaw| < 2.5°), and how many of the seeds are right
-  python docs/scripts/recovery_experiments.py check --drive DIR [--lane-weight 1] [--strikes 3]
-      [--jump FRAME,DX,DY] [--cache DIR] [--init-sigma M DEG] [--seeds 1] [--no-check]
+  python docs/scripts/recovery_experiments.py check --drive DIR [--lane-weight 1] [--ratio 2]
+      [--race-margin 60] [--race-s 8] [--jump FRAME,DX,DY [--trace]] [--cache DIR]
+      [--init-sigma M DEG] [--seeds 1] [--first-seed 0] [--no-check]
       [--start-shifts S,S,... | none] [--start-lateral D,D | none] [--frames-of-check N]
-      the whole drive with the lane check on: re-initialisations, MAE / max |lat|; the shipped
+      the whole drive with the lane check on: re-initialisations, MAE / max |lat| (with --jump:
+      when |lat| is under 0.3 m again and the MAE lat over the 10 s from the jump); the shipped
       network's cached outputs with --cache (see backend_equivalence.py), else the oracle;
       --init-sigma also starts from a perturbed fix (search_start) and prints from when on the
       lateral error stays < 0.3 m, and the MAE lat after 10 s beside a start from the truth;
@@ -85,13 +87,16 @@ def check(args, seq, hd, index) -> None:
     if args.start_lateral is not None and hyp is not None:
         hyp = dataclasses.replace(hyp, lateral_m=() if args.start_lateral == "none" else
                                   tuple(float(v) for v in args.start_lateral.split(",")))
-    rec = RecoveryConfig(lane_weight=args.lane_weight, strikes=args.strikes, hypotheses=hyp,
-                         check_every=0 if args.no_check else RecoveryConfig.check_every)
+    race = dataclasses.replace(RecoveryConfig.race, **{k: v for k, v in (("margin", args.race_margin),
+                                                                          ("max_s", args.race_s)) if v is not None})
+    rec = RecoveryConfig(lane_weight=args.lane_weight, hypotheses=hyp, race=race,
+                         check_every=0 if args.no_check else RecoveryConfig.check_every,
+                         ratio=args.ratio or RecoveryConfig.ratio)
     if args.frames_of_check:
         seq = head(seq, args.frames_of_check)
     jump = None if args.jump is None else (int(args.jump[0]), args.jump[1], args.jump[2])
     t = seq.timestamps - seq.timestamps[0]
-    for seed in range(args.seeds):
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
         p = per if args.cache else OraclePerception(seq, index, seed=seed)
         try:
             if args.no_align:
@@ -107,6 +112,19 @@ def check(args, seq, hd, index) -> None:
         lat = np.abs(pose_error(seq.T_world_vehicle, run.poses).lat)
         reinit = ", ".join(f"frame {r['frame']} ({r['reason']})" for r in run.reinitialisations) or "none"
         line = f"seed {seed}: MAE lat {lat.mean():.3f} m, max {lat.max():.2f} m; re-initialisations: {reinit}"
+        if run.lane_races:
+            line += "; lane races (frame → decided, kept): " + ", ".join(
+                f"{r['frame']}→{r['decided_frame']} {r['kept']}" for r in run.lane_races)
+        if jump is not None:
+            j = jump[0]
+            back = next((i for i in range(j, len(lat)) if np.all(lat[i:i + 50] < 0.3)), None)
+            first = next((i for i in range(j, len(lat)) if lat[i] < 0.3), None)
+            line += (f"; first < 0.3 m {'never' if first is None else f'{t[first] - t[j]:.1f} s'} after the jump,"
+                     f" MAE lat over the 10 s from it {lat[(t >= t[j]) & (t < t[j] + 10)].mean():.3f} m")
+            if args.trace:
+                print("  |lat| from the jump on:", " ".join(f"{v:.2f}" for v in lat[j:j + 40]))
+            line += (f"; after the jump |lat| {lat[j]:.2f} m, < 0.3 m again "
+                     + ("never" if back is None else f"{t[back] - t[j]:.1f} s later (frame {back})"))
         if args.init_sigma is not None:
             ref = localize_sequence(seq, hd, p, LocalizerConfig(), seed=seed, progress=False, recovery=rec)
             lat_ref = np.abs(pose_error(seq.T_world_vehicle, ref.poses).lat)
@@ -162,8 +180,12 @@ def main() -> None:
     ap.add_argument("--drive", required=True, type=Path)
     ap.add_argument("--lane-weight", type=float, default=1.0)
     ap.add_argument("--seeds", type=int, default=None)
+    ap.add_argument("--first-seed", type=int, default=0, help="check: the seeds are FIRST … FIRST + SEEDS - 1")
     ap.add_argument("--frames", type=int, default=15, help="start: frames of the drive used")
-    ap.add_argument("--strikes", type=int, default=3)
+    ap.add_argument("--ratio", type=float, default=None, help="check: how much better a pose aside must fit")
+    ap.add_argument("--race-margin", type=float, default=None)
+    ap.add_argument("--race-s", type=float, default=None)
+    ap.add_argument("--trace", action="store_true", help="check --jump: |lat| of the 40 frames from the jump on")
     ap.add_argument("--jump", type=lambda s: [float(v) for v in s.split(",")], default=None)
     ap.add_argument("--cache", type=Path, default=None)
     ap.add_argument("--init-sigma", nargs=2, type=float, default=None)

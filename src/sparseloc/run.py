@@ -44,22 +44,26 @@ class RecoveryConfig:
 
     ``init_frames``: frames the start's global search runs on (its candidates compared on all).
     The lane check (:func:`~sparseloc.backend.search.check_lane`) runs every ``check_every``
-    frames with perception from frame ``check_from`` on; ``strikes`` disagreeing checks in a row
-    re-initialise the pose graph at the search's pose (``check_every = 0``: no checks).
-    ``lane_weight``: the ego-lane term (:func:`~sparseloc.backend.search.lane_term`) in the
-    start's search and in the checks: lanes with the same borders look alike, the network's
-    direct / alternative classes do not (docs/backend.md, "Recovery"). ``hypotheses``: after a
-    searched start, that start moved along the road, each with its own pose graph until the images
-    choose (:class:`~sparseloc.backend.hypotheses.StartHypotheses`; None: the start as found)."""
+    frames with perception from frame ``check_from`` on (``check_every = 0``: no checks). When
+    the image fits a pose ``min_shift_m`` or more beside the window's ``ratio`` times better, a
+    lane race starts: a second pose graph from that pose runs beside the window's, both scored
+    on every image, until one falls ``race.margin`` behind or ``race.max_s`` pass (then the
+    window's is kept); the car's estimate is the window's until it is dropped (docs/backend.md,
+    "The lane race"). ``lane_weight``: the ego-lane term
+    (:func:`~sparseloc.backend.search.lane_term`) in the start's search, the checks and the
+    races: lanes with the same borders look alike, the network's direct / alternative classes do
+    not (docs/backend.md, "Recovery"). ``hypotheses``: after a searched start, that start moved
+    along the road, each with its own pose graph until the images choose
+    (:class:`~sparseloc.backend.hypotheses.StartHypotheses`; None: the start as found)."""
 
     init_frames: int = 5
     lane_weight: float = 1.0
     check_every: int = 5
     check_from: int = 10
-    strikes: int = 3
     lat_sigma_m: float = 1.8
     min_shift_m: float = 2.0
-    ratio: float = 3.0
+    ratio: float = 2.0
+    race: HypothesesConfig = HypothesesConfig(margin=90.0, max_s=8.0)
     hypotheses: HypothesesConfig | None = HypothesesConfig()
 
 
@@ -112,7 +116,8 @@ class LocalizationResult:
     skipped_frames: tuple[int, ...] = ()   # frames whose input was unusable (localized by odometry)
     frames_without_map: int = 0            # frames with perception that added no map factor
     rejected_lights: int = 0               # light associations refused by the innovation gate
-    reinitialisations: tuple[dict, ...] = ()   # {frame, t, reason} of each re-initialisation
+    reinitialisations: tuple[dict, ...] = ()   # {frame, t, reason, decided_frame, decided_t} of each
+    lane_races: tuple[dict, ...] = ()          # every lane race: the same and ``kept`` (window / rival)
     start_hypotheses: dict | None = None       # StartHypotheses.summary() of a searched start
 
 
@@ -274,10 +279,11 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
     no_map = {name: np.zeros(N, bool) for name in configs}
     rejected = {name: np.zeros(N, int) for name in configs}
     reinits: dict[str, list[dict]] = {name: [] for name in configs}
-    strikes: dict[str, list] = {name: [] for name in configs}   # the disagreeing lane checks in a row
+    raced: dict[str, list[dict]] = {name: [] for name in configs}   # every lane race, decided
     warned: set[str] = set()
     skipped: list[int] = []
     hyps: dict[str, StartHypotheses] = {}     # the start's hypotheses along the road, by config
+    races: dict[str, dict] = {}               # the lane race under way (its start), by config
 
     def store(name: str, k: int, est, scale_k: float, yaw_bias_k: float) -> None:
         poses, covs, npts, nl, scale, yaw_bias = out[name]
@@ -305,6 +311,7 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
                                          tuple(k for k in skipped if k < n), int(no_map[name][:n].sum()),
                                          int(rejected[name][:n].sum()),
                                          tuple(r for r in reinits[name] if r["frame"] < n),
+                                         tuple(r for r in raced[name] if r["frame"] < n),
                                          hyps[name].summary() if name in hyps else None)
                 for name, (poses, covs, npts, nl, scale, yaw_bias) in out.items()}
 
@@ -380,15 +387,26 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
                 try:
                     est = loc.step(t, p, delta, sig[i] if i is not None else None)
                     if isinstance(loc, StartHypotheses) and loc.resolved:
-                        settle(name)
+                        if hyps.get(name) is loc:
+                            settle(name)
+                        else:                              # a lane race decided
+                            won = loc.best != (0.0, 0.0)
+                            r = {**races[name], "decided_frame": k, "decided_t": round(t - float(t0), 3)}
+                            raced[name].append({**r, "kept": "rival" if won else "window"})
+                            if won:
+                                reinits[name].append({**r, "reason": r["reason"] + (
+                                    f"; its pose graph fitted the images better until frame {k}")})
                         locs[name] = loc = loc.localizer
                 except RuntimeError as e:   # GTSAM: indeterminate (singular) linear system
                     raise LocalizationError(f"{name}: the pose graph became singular at frame {k} "
                                             f"(t = {t:.2f} s): {str(e).strip().splitlines()[0]}",
                                             results(k) if k > 0 else None) from None
                 if p is not None and rec.check_every and k >= rec.check_from and isinstance(loc, Localizer) and (
-                        k % rec.check_every == 0 or strikes[name]):
-                    est = _lane_check(index, seq.camera, loc, est, p, t, k, rec, strikes, reinits, name, float(t0))
+                        k % rec.check_every == 0):
+                    race = _lane_race(index, seq.camera, loc, est, p, t, k, rec,
+                                      lambda cfg=configs[name]: Localizer(hd, seq.camera, cfg, index), float(t0))
+                    if race is not None:
+                        locs[name], races[name] = race
                 store(name, k, est, loc.scale, loc.yaw_bias)
                 if perception is not None and k not in skipped:
                     run = no_map[name][max(0, k - NO_MAP_WARN_FRAMES + 1):k + 1]
@@ -402,32 +420,28 @@ def localize_sequence_multi(seq: Sequence, hd, perception: Callable[[int, Path],
     return results(N)
 
 
-def _lane_check(index: MapIndex, camera, loc: Localizer, est, p: PerceptionOutput, t: float, k: int,
-                rec: RecoveryConfig, strikes: dict, reinits: dict, name: str, t0: float):
-    """One lost-lane check of frame ``k``. A disagreement proposes a pose; the next frames with
-    perception test that pose, carried on by the window's own motion, until ``rec.strikes``
-    checks in a row agree (then ``loc`` is re-initialised there) or one does not (the proposal
-    is dropped). Returns the frame's estimate (the re-initialised one if so)."""
-    pending = strikes[name]                 # [(T_window, T_proposed)] of the checks in a row
-    T_cand = None
-    if pending:                             # the proposal moved as the window moved since
-        T_prev_window, T_prev_alt = pending[-1]
-        T_cand = est.pose @ np.linalg.inv(T_prev_window) @ T_prev_alt
+def _lane_race(index: MapIndex, camera, loc: Localizer, est, p: PerceptionOutput, t: float, k: int,
+               rec: RecoveryConfig, make_localizer, t0: float):
+    """One lost-lane check of frame ``k``; when the image fits a pose ``rec.min_shift_m`` or more
+    beside the window's ``rec.ratio`` times better, a race: a second pose graph started
+    there (the odometry scale and yaw-rate bias kept) runs beside the window's, each scored on the
+    images (:class:`StartHypotheses` with ``rec.race``), until one falls ``margin`` behind or
+    ``max_s`` have passed (then the window's is kept). Returns (race, its record) or None."""
     chk = check_lane(index, camera, p, est.pose, loc.config, lat_sigma_m=rec.lat_sigma_m,
                      min_shift_m=rec.min_shift_m, ratio=rec.ratio, ground=loc.config.ground_sigma is not None,
-                     T_candidate=T_cand, lane_weight=rec.lane_weight)
+                     lane_weight=rec.lane_weight)
     if not chk.disagrees:
-        pending.clear()
-        return est
-    pending.append((est.pose, chk.T_world_vehicle))
-    if len(pending) < rec.strikes:
-        return est
-    reinits[name].append({"frame": k, "t": round(t - t0, 3), "reason": (
-        f"lane check: the image fits a pose {chk.shift_m:+.2f} m beside the window's "
-        f"{chk.ratio:.1f}x better, {len(pending)} checks in a row")})
-    pending.clear()
-    loc.initialize(t, chk.T_world_vehicle, DEFAULT_PRIOR_SIGMA, keep_estimates=True)
-    return loc.step(t, p, None)
+        return None
+    rival = make_localizer()
+    rival.scale, rival.yaw_bias = loc.scale, loc.yaw_bias
+    rival.initialize(t, chk.T_world_vehicle, DEFAULT_PRIOR_SIGMA, keep_estimates=True)
+    rival.step(t, p, None)
+    d = np.linalg.inv(est.pose) @ chk.T_world_vehicle
+    off = (round(float(d[0, 3]), 2), round(float(d[1, 3]), 2))   # (along, across) m; not (0, 0): ≥ min_shift_m
+    race = StartHypotheses({(0.0, 0.0): loc, off: rival}, index, rec.race, float(t), {(0.0, 0.0): 0.0, off: 0.0},
+                          incumbent=(0.0, 0.0))
+    return race, {"frame": k, "t": round(t - t0, 3), "reason": (
+        f"lane check: the image fits a pose {chk.shift_m:+.2f} m beside the window's {chk.ratio:.1f}x better")}
 
 
 def write_results(out: Path, seq: Sequence, res: LocalizationResult, extra: dict | None = None) -> dict:
@@ -458,6 +472,8 @@ def write_results(out: Path, seq: Sequence, res: LocalizationResult, extra: dict
     metrics["frames_without_map"] = int(res.frames_without_map)
     metrics["rejected_lights"] = int(res.rejected_lights)
     metrics["reinitialisations"] = [dict(r) for r in res.reinitialisations]
+    if res.lane_races:
+        metrics["lane_races"] = [dict(r) for r in res.lane_races]
     if res.start_hypotheses is not None:
         metrics["start_hypotheses"] = res.start_hypotheses
     metrics.update(extra or {})

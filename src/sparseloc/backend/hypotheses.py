@@ -13,6 +13,10 @@ Until then :meth:`StartHypotheses.step` returns the estimate of the hypothesis f
 far* (what a car knows at that frame); ``localize`` writes the kept hypothesis's own pose graph
 from the first frame on, so the poses before the decision (``decided_frame`` in
 ``metrics.json``'s ``start_hypotheses``) are revised once it is made.
+
+The same scoring decides a lane race during a drive (``localize --lane-check``): the window's
+pose graph, the ``incumbent``, against one started where a lane check found a better-fitting
+pose; there the estimate stays the window's until it is dropped.
 """
 
 from __future__ import annotations
@@ -93,7 +97,10 @@ class StartHypotheses:
     """The hypotheses of one run; ``step`` like :meth:`Localizer.step`, returning the estimate
     of the best-fitting live hypothesis. ``fit``: {offset: summed fit}; ``dropped``: {offset:
     (frame, reason)}; ``history``: {offset: [(PoseEstimate, scale, yaw bias) of each frame]}
-    while two or more were live (the kept one's is then its whole pose graph's since the start)."""
+    while two or more were live (the kept one's is then its whole pose graph's since the start).
+    ``incumbent``: a hypothesis that is the estimate while it lives and is kept when ``max_s``
+    pass (a lane race's window: a rival must fall ``margin`` ahead to replace it); None: the
+    best so far is, and the best is kept."""
 
     localizers: dict[Offset, Localizer]
     index: MapIndex
@@ -103,6 +110,7 @@ class StartHypotheses:
     history: dict[Offset, list] = field(default_factory=dict)
     dropped: dict[Offset, tuple[int, str]] = field(default_factory=dict)
     frames: int = 0
+    incumbent: Offset | None = None
 
     @classmethod
     def start(cls, make_localizer, index: MapIndex, timestamp: float, T_start: np.ndarray,
@@ -168,10 +176,11 @@ class StartHypotheses:
             if gap > self.config.margin:
                 self.dropped[s] = (k, f"fits {gap:.0f} worse than {label(best)}")
         if timestamp - self.t_start >= self.config.max_s:
+            keep = self.incumbent if self.incumbent in self.live else self.best
             for s in self.live:
-                if s != best:
-                    self.dropped[s] = (k, f"{self.config.max_s:.0f} s passed; {label(best)} fits best")
-        return est[best]
+                if s != keep:
+                    self.dropped[s] = (k, f"{self.config.max_s:.0f} s passed; {label(keep)} kept")
+        return est[self.incumbent if self.incumbent in self.live else self.best]
 
     def summary(self) -> dict:
         """What metrics.json records: the offsets [along, across] m, the one kept (the best so far

@@ -237,9 +237,11 @@ def perception_source(oracle: bool, checkpoint: str | None) -> str:
                    "own pose graph until the images choose one (metrics.json: start_hypotheses; the "
                    "poses before the choice are those of the kept one).")
 @click.option("--lane-check", is_flag=True,
-              help="Check for a lost lane (every 5 frames a wide single-image search on the lane borders "
-                   "and the network's own-lane class; three agreeing disagreements in a row re-initialise "
-                   "the pose graph). Experimental: docs/backend.md.")
+              help="Check for a lost lane: every 5 frames a wide single-image search on the lane borders "
+                   "and the network's own-lane class; where it finds a pose 2 m or more aside that fits 2x "
+                   "better, a second pose graph starts there and races the window's, both scored on every "
+                   "image, until one falls behind (metrics.json: reinitialisations, with the frame the "
+                   "race began and the one it was decided). Experimental: docs/backend.md.")
 @click.option("--inject-jump", nargs=3, type=(int, float, float), default=None, metavar="FRAME DX DY",
               help="Test of the recovery: the odometry step ending at FRAME moves DX m forward and DY m "
                    "left more than measured.")
@@ -308,8 +310,13 @@ def localize_cmd(sequence, map_path, origin, oracle, checkpoint, costmap, backen
                    err=True)
     if res.frames_without_map:
         click.echo(f"{res.frames_without_map} of {len(res.timestamps)} frames added no map factor", err=True)
+    if res.lane_races:
+        kept = sum(r["kept"] == "window" for r in res.lane_races)
+        click.echo(f"{len(res.lane_races)} lane race(s), {kept} of them won by the window's pose graph "
+                   "(metrics.json: lane_races)", err=True)
     for r in res.reinitialisations:
-        click.echo(f"re-initialised at frame {r['frame']} ({r['t']:.1f} s into the drive): {r['reason']}", err=True)
+        click.echo(f"re-initialised at frame {r['frame']} ({r['t']:.1f} s into the drive; decided at frame "
+                   f"{r['decided_frame']}): {r['reason']}", err=True)
     if res.rejected_lights:
         click.echo(f"{res.rejected_lights} traffic-light association(s) refused by the innovation gate "
                    "(a light the map has elsewhere, or a wrong association)", err=True)
