@@ -463,7 +463,7 @@ class LaneCheck:
 def check_lane(index: MapIndex, camera: PinholeCamera, perception: PerceptionOutput, T_window,
                config: LocalizerConfig | None = None, lat_sigma_m: float = 1.8, yaw_sigma_deg: float = 1.0,
                min_shift_m: float = 1.0, ratio: float = 1.5, ground: bool = True,
-               prior_weight: float = 0.1, T_candidate=None, lane_weight: float = 0.0) -> LaneCheck:
+               prior_weight: float = 0.1, lane_weight: float = 0.0) -> LaneCheck:
     """Does the image say the car is in another lane than the pose graph's ``T_window``?
 
     A :func:`global_search` around ``T_window`` over ±2.5·``lat_sigma_m`` laterally (wide enough
@@ -471,22 +471,15 @@ def check_lane(index: MapIndex, camera: PinholeCamera, perception: PerceptionOut
     window's pose and the search's compared by :func:`objective` with the prior at
     ``prior_weight`` (the question is what the image says: at full weight a wide prior still
     outweighed an image that fitted the true lane 25 times better per point, 4 m away).
-    ``T_candidate``: instead of searching, test that pose (e.g. an earlier check's, carried on by
-    the odometry) after the local solver's refinement — a confirmation of one hypothesis.
     ``lane_weight``: :func:`lane_term` in the search and in the comparison (0: borders only)."""
     config = config or LocalizerConfig()
     T = as_matrix(T_window)
     sigma = np.array([np.radians(0.5), np.radians(0.5), np.radians(yaw_sigma_deg), 0.5, lat_sigma_m, 0.1])
-    if T_candidate is None:
-        res = global_search(index, camera, perception, T, sigma, config,
-                            SearchConfig(refine=4, lane_weight=lane_weight), ground=ground, prior_weight=prior_weight)
-        if not np.isfinite(res.cost):
-            return LaneCheck(False, T, 0.0, float("nan"))
-        T_alt = res.T_world_vehicle
-    else:
-        T_alt = localize_single_frame(index, camera, perception, as_matrix(T_candidate), config,
-                                      prior_sigma=np.array([0.01, 0.01, np.radians(yaw_sigma_deg), 0.5, 0.5, 0.1]),
-                                      ground=ground)[0]
+    res = global_search(index, camera, perception, T, sigma, config,
+                        SearchConfig(refine=4, lane_weight=lane_weight), ground=ground, prior_weight=prior_weight)
+    if not np.isfinite(res.cost):
+        return LaneCheck(False, T, 0.0, float("nan"))
+    T_alt = res.T_world_vehicle
     fine = build_costmap(perception, config.costmap, config.costmap_config)
     pts = candidate_points(index, camera, T, config.border_range + 2.5 * lat_sigma_m + 2.0, SearchConfig().max_points)
     both = np.stack([T, T_alt])
