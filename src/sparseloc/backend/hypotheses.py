@@ -99,7 +99,7 @@ class StartHypotheses:
     (frame, reason)}; ``history``: {offset: [(PoseEstimate, scale, yaw bias) of each frame]}
     while two or more were live (the kept one's is then its whole pose graph's since the start).
     ``incumbent``: a hypothesis that is the estimate while it lives and is kept when ``max_s``
-    pass (a lane race's window: a rival must fall ``margin`` ahead to replace it); None: the
+    pass (a lane race's window: a rival must pull ``margin`` ahead to replace it); None: the
     best so far is, and the best is kept."""
 
     localizers: dict[Offset, Localizer]
@@ -175,12 +175,12 @@ class StartHypotheses:
             gap = self.fit[s] - self.fit[best]
             if gap > self.config.margin:
                 self.dropped[s] = (k, f"fits {gap:.0f} worse than {label(best)}")
+        keep = self.incumbent if self.incumbent in self.live else self.best
         if timestamp - self.t_start >= self.config.max_s:
-            keep = self.incumbent if self.incumbent in self.live else self.best
             for s in self.live:
                 if s != keep:
                     self.dropped[s] = (k, f"{self.config.max_s:.0f} s passed; {label(keep)} kept")
-        return est[self.incumbent if self.incumbent in self.live else self.best]
+        return est[keep]
 
     def summary(self) -> dict:
         """What metrics.json records: the offsets [along, across] m, the one kept (the best so far
