@@ -6,7 +6,7 @@ Usage:
       oracle perception; per seed of a 3 m / 10° start: the first pose's error after the
       searched start (right: |lat| < 0.5 m and |yaw| < 2.5°), and how many of the seeds are right
   python docs/scripts/recovery_experiments.py check --drive DIR [--lane-weight 1] [--ratio 2]
-      [--race-margin 60] [--race-s 8] [--jump FRAME,DX,DY [--trace]] [--cache DIR]
+      [--race-margin 90] [--race-s 8] [--jump FRAME,DX,DY [--trace]] [--cache DIR]
       [--init-sigma M DEG] [--seeds 1] [--first-seed 0] [--no-check]
       [--start-shifts S,S,... | none] [--start-lateral D,D | none] [--frames-of-check N]
       the whole drive with the lane check on: re-initialisations, MAE / max |lat| (with --jump:
